@@ -1,0 +1,81 @@
+"""Command line: `rcm-jax demo | kinematic | mjcf | consistent`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _cmd_demo(args) -> int:
+    from rcm_jax.experiments import run_kinematic
+
+    run_kinematic(args.out + "/kinematic")
+    return 0
+
+
+def _cmd_kinematic(args) -> int:
+    from rcm_jax.experiments import run_kinematic
+
+    run_kinematic(args.out, K_range=args.k_range)
+    return 0
+
+
+def _cmd_mjcf(args) -> int:
+    from rcm_jax.mjcf import write_mjcf
+
+    path, report = write_mjcf(args.out, trocar_world=tuple(args.trocar))
+    print(f"wrote {path}: {report.describe()}")
+    return 0
+
+
+def _cmd_consistent(args) -> int:
+    import jax
+    import numpy as np
+
+    from rcm_jax.identification import physically_consistent
+    from rcm_jax.params import inertia_consistency, load_params
+
+    with jax.enable_x64(True):
+        table = load_params()
+        print("table parameters:")
+        for r in inertia_consistency(table):
+            print("  " + r.describe())
+        fitted, report = physically_consistent(table, return_report=True)
+        print("physically consistent equivalent:")
+        for r in inertia_consistency(fitted):
+            print(f"  {r.describe()}, eigenvalues {np.round(r.eigenvalues, 6)}")
+        print(report.describe())
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="rcm-jax", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("demo", help="the main job: kinematic RCM experiment on the CPU")
+    p.add_argument("--out", default="results", help="results directory (default: results)")
+    p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("kinematic", help="thesis section 5.2 kinematic RCM experiment")
+    p.add_argument("--out", default="results/kinematic")
+    p.add_argument("--k-range", type=float, default=5.0, help="joint-range null-space gain")
+    p.set_defaults(func=_cmd_kinematic)
+
+    p = sub.add_parser("mjcf", help="fit consistent inertias and write the MJCF model")
+    p.add_argument("--out", default="mjcf/lwr4plus.xml")
+    p.add_argument("--trocar", type=float, nargs=3, default=(0.5, 0.5, 0.0), metavar="X")
+    p.set_defaults(func=_cmd_mjcf)
+
+    p = sub.add_parser("consistent", help="report inertia consistency and the equivalent set")
+    p.set_defaults(func=_cmd_consistent)
+
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"rcm-jax {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""Rigid-body dynamics of the arm (thesis section 2.2): Newton-Euler, CRBA, Coriolis, momentum.
+
+Joint-space model (eq. 2.23): `B(q) qdd + c(q, qd) + g(q) + F_v qd = tau + J_c^T f_ext`.
+All quantities in the base frame; gravity defaults to `params.gravity_base`. One arm per call;
+batch with `jax.vmap`. Recursions run over the 7 links, unrolled at trace time; each call recomputes
+everything from the state (the thesis's C++ cached the first call's rotations; see DESIGN.md).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from rcm_jax.kinematics import forward_kinematics, point_jacobian
+from rcm_jax.params import ArmParams, check_shape
+
+
+def _link_geometry(params: ArmParams, q):
+    """Joint axes z_{i-1}, joint points o_{i-1}, link origins o_i, COMs and world inertias."""
+    frames = forward_kinematics(params, q)
+    R = frames[1:, :3, :3]  # (7, 3, 3) rotation base <- frame i
+    z = frames[:7, :3, 2]  # axis of joint i
+    o_prev = frames[:7, :3, 3]  # origin o_{i-1} (on the axis of joint i)
+    o = frames[1:, :3, 3]  # origin o_i
+    c = o + jnp.einsum("ijk,ik->ij", R, params.com)  # centres of mass, base frame
+    inertia = jnp.einsum("iab,ibc,idc->iad", R, params.inertia, R)  # about COM, base axes
+    return z, o_prev, o, c, inertia
+
+
+def rnea(params: ArmParams, q, qd, qdd, gravity=None, friction: bool = True) -> jax.Array:
+    """Inverse dynamics by recursive Newton-Euler (eq. 2.19-2.22), in the base frame.
+
+    Args:
+        q: (7,) rad; qd: (7,) rad/s; qdd: (7,) rad/s^2.
+        gravity: (3,) m/s^2 in the base frame; None for `params.gravity_base`.
+        friction: include viscous friction `eta_i qd_i` (eq. 2.22).
+    Returns:
+        tau: (7,) N*m, `B qdd + c + g (+ F_v qd)`.
+    """
+    q = check_shape("q", q, (7,))
+    qd = check_shape("qd", qd, (7,))
+    qdd = check_shape("qdd", qdd, (7,))
+    g = params.gravity_base if gravity is None else check_shape("gravity", gravity, (3,))
+    with jax.named_scope("rnea"):
+        z, o_prev, o, c, inertia = _link_geometry(params, q)
+        # Forward recursion: angular velocity/acceleration and linear acceleration of o_i.
+        w = jnp.zeros(3, q.dtype)
+        wd = jnp.zeros(3, q.dtype)
+        a = -jnp.asarray(g, q.dtype)  # base acceleration -g accounts for gravity
+        forces, moments_com = [], []
+        for i in range(7):
+            w_new = w + qd[i] * z[i]
+            wd = wd + qdd[i] * z[i] + qd[i] * jnp.cross(w, z[i])
+            w = w_new
+            r = o[i] - o_prev[i]
+            a_c = a + jnp.cross(wd, c[i] - o_prev[i])
+            a_c = a_c + jnp.cross(w, jnp.cross(w, c[i] - o_prev[i]))
+            a = a + jnp.cross(wd, r) + jnp.cross(w, jnp.cross(w, r))
+            forces.append(params.mass[i] * a_c)
+            moments_com.append(inertia[i] @ wd + jnp.cross(w, inertia[i] @ w))
+        # Backward recursion: force f_i and moment n_i (about o_{i-1}) exerted on link i by i-1.
+        f = jnp.zeros(3, q.dtype)
+        n = jnp.zeros(3, q.dtype)
+        tau = []
+        for i in reversed(range(7)):
+            n = (
+                n
+                + jnp.cross(o[i] - o_prev[i], f)
+                + jnp.cross(c[i] - o_prev[i], forces[i])
+                + moments_com[i]
+            )
+            f = f + forces[i]
+            tau.append(n @ z[i])
+        tau = jnp.stack(tau[::-1])
+        if friction:
+            tau = tau + params.viscous_friction * qd
+        return tau
+
+
+def gravity_torque(params: ArmParams, q, gravity=None) -> jax.Array:
+    """g(q) = NE_g(q, 0, 0): (7,) N*m (table 2.4)."""
+    zero = jnp.zeros_like(jnp.asarray(q))
+    return rnea(params, q, zero, zero, gravity)
+
+
+def coriolis_torque(params: ArmParams, q, qd) -> jax.Array:
+    """c(q, qd) = NE_0(q, qd, 0): (7,) N*m, Coriolis and centrifugal torques (no friction)."""
+    q = jnp.asarray(q)
+    return rnea(params, q, qd, jnp.zeros_like(q), jnp.zeros(3, q.dtype), friction=False)
+
+
+def mass_matrix_ne(params: ArmParams, q) -> jax.Array:
+    """B(q) from Newton-Euler columns NE_0(q, 0, e_i) (table 2.4): (7, 7) kg*m^2."""
+    q = check_shape("q", q, (7,))
+    zero = jnp.zeros_like(q)
+    g0 = jnp.zeros(3, q.dtype)
+
+    def column(e):
+        return rnea(params, q, zero, e, g0, friction=False)
+
+    return jax.vmap(column, out_axes=1)(jnp.eye(7, dtype=q.dtype))
+
+
+def _spatial_inertia(mass, c, inertia_com) -> jax.Array:
+    """(6, 6) spatial inertia about the base origin, [angular; linear] ordering."""
+    cx = jnp.array([[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]], [-c[1], c[0], 0.0]], dtype=c.dtype)
+    top = jnp.concatenate([inertia_com + mass * cx @ cx.T, mass * cx], axis=1)
+    bottom = jnp.concatenate([mass * cx.T, mass * jnp.eye(3, dtype=c.dtype)], axis=1)
+    return jnp.concatenate([top, bottom], axis=0)
+
+
+def crba(params: ArmParams, q) -> jax.Array:
+    """B(q) by the composite-rigid-body algorithm: (7, 7) kg*m^2, symmetric positive definite.
+
+    Spatial quantities in the base frame: joint motion axes `s_j = [z_{j-1}; o_{j-1} x z_{j-1}]`,
+    composite inertias of links j..7 `I^c_j`, and `B_ij = s_i^T I^c_{max(i,j)} s_j`.
+    """
+    q = check_shape("q", q, (7,))
+    with jax.named_scope("crba"):
+        z, o_prev, _, c, inertia = _link_geometry(params, q)
+        spatial = jax.vmap(_spatial_inertia)(params.mass, c, inertia)  # (7, 6, 6)
+        composite = jnp.cumsum(spatial[::-1], axis=0)[::-1]  # I^c_j = sum_{k >= j} I_k
+        s = jnp.concatenate([z, jnp.cross(o_prev, z)], axis=1)  # (7, 6)
+        F = jnp.einsum("jab,jb->ja", composite, s)  # I^c_j s_j
+        upper = s @ F.T  # [i, j] = s_i . I^c_j s_j, valid for i <= j
+        iu = jnp.triu(jnp.ones((7, 7), bool))
+        return jnp.where(iu, upper, upper.T)
+
+
+mass_matrix = crba
+
+
+def mass_matrix_dot_qd(params: ArmParams, q, qd) -> jax.Array:
+    """Bdot(q, qd) qd: (7,) N*m, by forward-mode differentiation `jax.jvp` of B along qd."""
+    q = jnp.asarray(q)
+    qd = jnp.asarray(qd)
+    _, Bdot = jax.jvp(lambda x: crba(params, x), (q,), (qd,))
+    return Bdot @ qd
+
+
+def coriolis_matrix(params: ArmParams, q, qd) -> jax.Array:
+    """C(q, qd): (7, 7) from Christoffel symbols of B by autodiff.
+
+    `C_ij = sum_k c_ijk qd_k`, `c_ijk = (dB_ij/dq_k + dB_ik/dq_j - dB_jk/dq_i) / 2`; satisfies
+    `C qd = c(q, qd)` and `Bdot - 2C` skew-symmetric.
+    """
+    q = check_shape("q", q, (7,))
+    qd = check_shape("qd", qd, (7,))
+    dB = jax.jacfwd(lambda x: crba(params, x))(q)  # [i, j, k] = dB_ij / dq_k
+    return 0.5 * (
+        jnp.einsum("ijk,k->ij", dB, qd)
+        + jnp.einsum("ikj,k->ij", dB, qd)
+        - jnp.einsum("jki,k->ij", dB, qd)
+    )
+
+
+def beta(params: ArmParams, q, qd) -> jax.Array:
+    """beta(q, qd) = g - C^T qd = n - Bdot qd (eq. 4.2, 4.10): (7,) N*m, friction included in n.
+
+    Computed as `rnea(q, qd, 0) - Bdot qd` with `Bdot qd` by `jax.jvp`, so no Coriolis matrix is
+    formed.
+    """
+    q = jnp.asarray(q)
+    return rnea(params, q, qd, jnp.zeros_like(q)) - mass_matrix_dot_qd(params, q, qd)
+
+
+def forward_dynamics(
+    params: ArmParams, q, qd, tau, f_ext=None, link: int = 7, point_local=None, gravity=None
+) -> jax.Array:
+    """Joint accelerations from eq. 2.23: `B qdd + c + g + F_v qd = tau + J_c^T f_ext`.
+
+    Args:
+        q: (7,) rad; qd: (7,) rad/s; tau: (7,) N*m joint torques.
+        f_ext: (3,) N external point force in the base frame (None for none), applied at
+            `point_local` (3,) m of DH frame `link` (default: the frame origin).
+    Returns:
+        qdd: (7,) rad/s^2.
+    """
+    q = check_shape("q", q, (7,))
+    tau = check_shape("tau", tau, (7,))
+    rhs = tau - rnea(params, q, qd, jnp.zeros_like(q), gravity)
+    if f_ext is not None:
+        f_ext = check_shape("f_ext", f_ext, (3,))
+        frames = forward_kinematics(params, q)
+        T = frames[link]
+        point = T[:3, 3] if point_local is None else T[:3, :3] @ point_local + T[:3, 3]
+        rhs = rhs + point_jacobian(frames, link, point)[:3].T @ f_ext
+    return jnp.linalg.solve(crba(params, q), rhs)

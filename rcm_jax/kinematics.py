@@ -1,0 +1,125 @@
+"""Forward kinematics and geometric Jacobians of the DH chain (thesis section 2.1).
+
+Frame convention (standard DH, `A_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)`): frame i is attached
+to link i, joint i rotates about z_{i-1} through the origin o_{i-1}. Frames 5, 6 and 7 share the
+wrist point P6 as origin; the tool tip P7 lies `flange_length + tool_length` along z7.
+All functions are for one arm; batch with `jax.vmap`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from rcm_jax.params import ArmParams, check_shape
+
+
+def dh_transform(a, alpha, d, theta) -> jax.Array:
+    """(4, 4) homogeneous transform `Rz(theta) Tz(d) Tx(a) Rx(alpha)` (eq. 2.1)."""
+    ct, st = jnp.cos(theta), jnp.sin(theta)
+    ca, sa = jnp.cos(alpha), jnp.sin(alpha)
+    zero, one = jnp.zeros_like(ct), jnp.ones_like(ct)
+    return jnp.stack(
+        [
+            jnp.stack([ct, -st * ca, st * sa, a * ct]),
+            jnp.stack([st, ct * ca, -ct * sa, a * st]),
+            jnp.stack([zero, sa * one, ca * one, d * one]),
+            jnp.stack([zero, zero, zero, one]),
+        ]
+    )
+
+
+def forward_kinematics(params: ArmParams, q, world: bool = False) -> jax.Array:
+    """All DH frames of the arm.
+
+    Args:
+        params: arm parameters.
+        q: (7,) rad joint positions.
+        world: express in the world frame (through `T_world_base`, eq. 5.8) instead of the base.
+    Returns:
+        (8, 4, 4) homogeneous transforms `T_base_i` (or `T_world_i`) for i = 0..7; index 0 is the
+        base frame itself.
+    """
+    q = check_shape("q", q, (7,))
+    with jax.named_scope("forward_kinematics"):
+        T = jnp.eye(4, dtype=q.dtype)
+        if world:
+            T = params.T_world_base.astype(q.dtype)
+        frames = [T]
+        for i in range(7):
+            T = T @ dh_transform(params.a[i], params.alpha[i], params.d[i], q[i])
+            frames.append(T)
+        return jnp.stack(frames)
+
+
+def world_to_base(params: ArmParams, p_world) -> jax.Array:
+    """A point (3,) m from the world frame to the base frame: `R^T (p_world - t)` (eq. 5.8)."""
+    T = params.T_world_base
+    return T[:3, :3].T @ (jnp.asarray(p_world) - T[:3, 3])
+
+
+def base_to_world(params: ArmParams, p_base) -> jax.Array:
+    """A point (3,) m from the base frame to the world frame (eq. 5.8)."""
+    T = params.T_world_base
+    return T[:3, :3] @ jnp.asarray(p_base) + T[:3, 3]
+
+
+def tool_points(params: ArmParams, frames: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(P6, P7): wrist point and tool tip, (3,) m each, in the frame of `frames`."""
+    T7 = frames[7]
+    p6 = T7[:3, 3]
+    p7 = p6 + params.tool_offset * T7[:3, 2]
+    return p6, p7
+
+
+def p6_p7(params: ArmParams, q, world: bool = False) -> tuple[jax.Array, jax.Array]:
+    """Wrist point P6 and tool tip P7 for joint positions q: (7,) rad -> ((3,) m, (3,) m)."""
+    return tool_points(params, forward_kinematics(params, q, world))
+
+
+def point_jacobian(frames: jax.Array, link: int, point) -> jax.Array:
+    """(6, 7) geometric Jacobian [linear; angular] of a point fixed to `link` (1..7).
+
+    `point` (3,) m is the point's current position in the frame of `frames` (base or world); the
+    result is expressed in that frame. Columns of joints beyond `link` are zero.
+    """
+    if not 1 <= link <= 7:
+        raise ValueError(f"link: expected 1..7, got {link}")
+    z = frames[:7, :3, 2]  # (7, 3) joint axes z_{j-1}
+    o = frames[:7, :3, 3]  # (7, 3) points on the joint axes o_{j-1}
+    lin = jnp.cross(z, point - o)
+    mask = (jnp.arange(7) < link)[:, None]
+    return jnp.concatenate([jnp.where(mask, lin, 0.0).T, jnp.where(mask, z, 0.0).T], axis=0)
+
+
+def geometric_jacobian(
+    params: ArmParams, q, link: int = 7, point_local=None, world: bool = False
+) -> jax.Array:
+    """(6, 7) geometric Jacobian [linear; angular] of a frame or a point of a link.
+
+    Args:
+        q: (7,) rad.
+        link: 1..7, the link the point is fixed to.
+        point_local: (3,) m, the point in DH frame `link`; None for the frame origin.
+        world: express in the world frame instead of the base frame.
+    """
+    frames = forward_kinematics(params, q, world)
+    T = frames[link]
+    if point_local is None:
+        point = T[:3, 3]
+    else:
+        point_local = check_shape("point_local", point_local, (3,))
+        point = T[:3, :3] @ point_local + T[:3, 3]
+    return point_jacobian(frames, link, point)
+
+
+def p6_p7_jacobians(params: ArmParams, q, world: bool = False):
+    """Positions and linear Jacobians of P6 and P7.
+
+    Returns (p6 (3,) m, p7 (3,) m, J6 (3, 7), J7 (3, 7)); J6's last column is zero (eq. 3.15).
+    """
+    frames = forward_kinematics(params, q, world)
+    p6, p7 = tool_points(params, frames)
+    J6 = point_jacobian(frames, 6, p6)[:3]
+    J7 = point_jacobian(frames, 7, p7)[:3]
+    return p6, p7, J6, J7

@@ -1,0 +1,246 @@
+"""The Remote Center of Motion: RCM point and Jacobian, penetration angle, the velocity control law.
+
+Thesis chapter 3. The extended joint vector is `x = [q; lam]` (8,), `lam` in [0, 1] the fraction
+of the tool P6 -> P7 above the trocar. All functions are for one arm, in the base frame (z up);
+batch with `jax.vmap`. Gains are a pytree (`RCMGains`) so they can be vmapped and differentiated;
+structural choices are a static, hashable `ControlOptions`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+
+from rcm_jax.kinematics import p6_p7_jacobians
+from rcm_jax.params import ArmParams, check_shape
+
+
+def rcm_point(p6, p7, lam) -> jax.Array:
+    """P_rcm = P6 + lam (P7 - P6) (eq. 3.5): (3,) m."""
+    return p6 + lam * (p7 - p6)
+
+
+def rcm_jacobian(p6, p7, J6, J7, lam) -> jax.Array:
+    """J_RCM = [J6 + lam (J7 - J6), P7 - P6] (eq. 3.6): (3, 8), linear parts only."""
+    return jnp.concatenate([J6 + lam * (J7 - J6), (p7 - p6)[:, None]], axis=1)
+
+
+def rcm_point_of(params: ArmParams, q, lam) -> jax.Array:
+    """P_rcm for joint positions q (7,) rad and lam (): (3,) m in the base frame."""
+    p6, p7, _, _ = p6_p7_jacobians(params, q)
+    return rcm_point(p6, p7, lam)
+
+
+def rcm_jacobian_of(params: ArmParams, q, lam) -> jax.Array:
+    """J_RCM (3, 8) for joint positions q (7,) rad and lam ()."""
+    p6, p7, J6, J7 = p6_p7_jacobians(params, q)
+    return rcm_jacobian(p6, p7, J6, J7, lam)
+
+
+def penetration_angle(p6, p_rcm) -> jax.Array:
+    """gamma (eq. 3.13): rad, elevation of P6 above the RCM point, in (-pi/2, pi/2)."""
+    v = p6 - p_rcm
+    horizontal = jnp.sqrt(v[0] ** 2 + v[1] ** 2 + 1e-30)  # NaN-safe gradient at 0
+    return jnp.arctan2(v[2], horizontal)
+
+
+def p6_target(p_trocar, lambda_d, tool_offset, gamma, psi) -> jax.Array:
+    """P6 target that sets the penetration angle (eq. 3.13): (3,) m.
+
+    `P6_d = P_trocar + lambda_d * L * (cos g cos psi, cos g sin psi, sin g)`: P6 lies `lambda_d L`
+    from the trocar, at elevation `gamma` and azimuth `psi` (rad, about the frame's z axis),
+    where L = |P7 - P6| = `tool_offset` (m).
+    """
+    direction = jnp.stack(
+        [jnp.cos(gamma) * jnp.cos(psi), jnp.cos(gamma) * jnp.sin(psi), jnp.sin(gamma)]
+    )
+    return p_trocar + lambda_d * tool_offset * direction
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RCMGains:
+    """Gains of the RCM velocity control law; every field is a traced leaf.
+
+    K_rcm: (3,) 1/s, RCM error gain (eq. 3.8). K_t: (3,) 1/s, P6 task gain (eq. 3.10).
+    K_lambda: () 1/s, null-space lambda regulation (eq. 3.21).
+    K_range: () 1/s, null-space joint-range centering, `w_q = -K_range dH/dq` (eq. 3.19).
+    damping: () m, damping mu of damped least squares `J^T (J J^T + mu^2 I)^-1`.
+    clamp: () per-component limit of `[qdot; lamdot]` (rad/s and 1/s); inf for none.
+    lambda_margin: () width of the bands [0, m] and [1 - m, 1] in which the weight of lam in the
+        weighted pseudo-inverse falls smoothly to zero (see `lambda_weight`).
+    """
+
+    K_rcm: jax.Array
+    K_t: jax.Array
+    K_lambda: jax.Array
+    K_range: jax.Array
+    damping: jax.Array
+    clamp: jax.Array
+    lambda_margin: jax.Array
+
+
+def thesis_gains(dtype=None, K_range: float = 0.0) -> RCMGains:
+    """The gains of the thesis run (K_RCM = K_t = 0.5, K_lambda = 0.5, clamp 0.5).
+
+    The thesis's joint-range term was never active (integer division `-(1/8)*q`), hence
+    `K_range = 0` by default; pass a positive value to enable the real one.
+    """
+    dtype = dtype or jnp.zeros(()).dtype
+
+    def f(x):
+        return jnp.asarray(x, dtype)
+
+    return RCMGains(
+        K_rcm=f([0.5, 0.5, 0.5]),
+        K_t=f([0.5, 0.5, 0.5]),
+        K_lambda=f(0.5),
+        K_range=f(K_range),
+        damping=f(1e-3),
+        clamp=f(0.5),
+        lambda_margin=f(0.1),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlOptions:
+    """Static structure of the control law (hashable; pass as a static argument).
+
+    extended: use the extended task of eq. 3.10 (P6 target on top of the RCM) instead of eq. 3.8.
+    pinv: 'dls' damped least squares (finite everywhere, also gradients at singularities) or
+        'svd' the exact Moore-Penrose pseudo-inverse (gradients undefined where J is singular).
+    weight_lambda: keep lam inside [0, 1] by a weighted pseudo-inverse whose weight on lam vanishes
+        at the bounds (`lambda_weight`); False gives the thesis's unweighted law, under which lam
+        leaves [0, 1] during the approach from q0 = 0.
+    """
+
+    extended: bool = True
+    pinv: Literal["dls", "svd"] = "dls"
+    weight_lambda: bool = True
+
+    def __post_init__(self):
+        if self.pinv not in ("dls", "svd"):
+            raise ValueError(f"ControlOptions.pinv: expected 'dls' or 'svd', got {self.pinv!r}")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RCMTarget:
+    """Task references, base frame: p_trocar (3,) m, lambda_d (), gamma_d () rad, psi_d () rad."""
+
+    p_trocar: jax.Array
+    lambda_d: jax.Array
+    gamma_d: jax.Array
+    psi_d: jax.Array
+
+
+def pinv_dls(J, damping, weights=None) -> jax.Array:
+    """Damped least-squares inverse `W J^T (J W J^T + mu^2 I)^-1`: (n, m) for J (m, n).
+
+    weights: (n,) diagonal of W (None for the identity); a zero weight freezes that coordinate.
+    """
+    m = J.shape[0]
+    JW = J if weights is None else J * weights
+    A = JW @ J.T + damping**2 * jnp.eye(m, dtype=J.dtype)
+    return jnp.linalg.solve(A, JW).T  # A symmetric: (A^-1 J W)^T = W J^T A^-1
+
+
+def pinv_exact(J, weights=None) -> jax.Array:
+    """Moore-Penrose pseudo-inverse by SVD, (n, m); weighted `W^1/2 (J W^1/2)^+` if weights."""
+    if weights is None:
+        return jnp.linalg.pinv(J)
+    s = jnp.sqrt(weights)
+    return s[:, None] * jnp.linalg.pinv(J * s)
+
+
+def lambda_weight(lam, margin) -> jax.Array:
+    """Weight of lam in the pseudo-inverse: 1 inside [m, 1 - m], falling as a smoothstep to 0 at
+    lam = 0 and lam = 1 (0 outside). With it, the primary task moves lam ever less near a bound
+    and the joints take over, while the null-space lambda task (eq. 3.21) still acts on lam, so
+    lam cannot cross a bound that lambda_d lies inside (continuous time)."""
+
+    def smoothstep(x):
+        x = jnp.clip(x, 0.0, 1.0)
+        return x * x * (3.0 - 2.0 * x)
+
+    return smoothstep(lam / margin) * smoothstep((1.0 - lam) / margin)
+
+
+def joint_range_gradient(q, q_min, q_max) -> jax.Array:
+    """dH/dq of H = 1/(2N) sum ((q_i - qbar_i)/(qM_i - qm_i))^2 (eq. 3.19): (7,) 1/rad.
+
+    The thesis's eq. 3.20 drops the square of the range and assumes qbar = 0; its C++ computed
+    `-(1/8)*q` in integer arithmetic, i.e. zero. This is the true gradient.
+    """
+    n = q.shape[0]
+    span = q_max - q_min
+    return (q - 0.5 * (q_max + q_min)) / (n * span**2)
+
+
+def joint_range_cost(q, q_min, q_max) -> jax.Array:
+    """H_range(q) of eq. 3.19: () dimensionless, 0 at mid-range."""
+    n = q.shape[0]
+    return 0.5 / n * jnp.sum(((q - 0.5 * (q_max + q_min)) / (q_max - q_min)) ** 2)
+
+
+def rcm_control(
+    params: ArmParams,
+    gains: RCMGains,
+    q,
+    lam,
+    target: RCMTarget,
+    options: ControlOptions = ControlOptions(),
+):
+    """The RCM velocity control law, eq. 3.8 or the extended eq. 3.10.
+
+    `[qdot; lamdot] = J^+ K e + (I - J^+ J) w`, with the convergent error sign
+    `e = [t_d - P6; P_trocar - P_rcm]` (the thesis's eq. 3.11 sign `P_rcm - P_trocar` diverges) and
+    the null-space input `w = [-K_range dH/dq; K_lambda (lambda_d - lam)]` (eq. 3.19-3.21).
+    With `options.weight_lambda`, `J^+` is the weighted inverse `W J^T (J W J^T)^-1` and the
+    projector `I - J^+ J` still annihilates the task (J (I - J^+ J) = 0 for any W).
+
+    Args:
+        q: (7,) rad; lam: () fraction of the tool above the trocar.
+    Returns:
+        (xdot (8,) [rad/s x7, 1/s], info dict with `e_rcm` (3,) m, `e_t` (3,) m, `p_rcm` (3,) m,
+        `p6` (3,) m, `gamma` () rad).
+    """
+    q = check_shape("q", q, (7,))
+    lam = check_shape("lam", lam, ())
+    with jax.named_scope("rcm_control"):
+        p6, p7, J6, J7 = p6_p7_jacobians(params, q)
+        p_rcm = rcm_point(p6, p7, lam)
+        J_rcm = rcm_jacobian(p6, p7, J6, J7, lam)
+        e_rcm = target.p_trocar - p_rcm
+        t_d = p6_target(
+            target.p_trocar, target.lambda_d, params.tool_offset, target.gamma_d, target.psi_d
+        )
+        e_t = t_d - p6
+        if options.extended:
+            J_t = jnp.concatenate([J6, jnp.zeros((3, 1), J6.dtype)], axis=1)  # eq. 3.14-3.15
+            J = jnp.concatenate([J_t, J_rcm], axis=0)  # eq. 3.12, (6, 8)
+            Ke = jnp.concatenate([gains.K_t * e_t, gains.K_rcm * e_rcm])
+        else:
+            J = J_rcm
+            Ke = gains.K_rcm * e_rcm
+        weights = None
+        if options.weight_lambda:
+            one = jnp.ones(7, J.dtype)
+            weights = jnp.concatenate([one, lambda_weight(lam, gains.lambda_margin)[None]])
+        if options.pinv == "dls":
+            Jp = pinv_dls(J, gains.damping, weights)
+        else:
+            Jp = pinv_exact(J, weights)
+        w = jnp.concatenate(
+            [
+                -gains.K_range * joint_range_gradient(q, params.q_min, params.q_max),
+                (gains.K_lambda * (target.lambda_d - lam))[None],
+            ]
+        )
+        xdot = Jp @ Ke + w - Jp @ (J @ w)  # (I - J^+ J) w without forming the 8x8 projector
+        xdot = jnp.clip(xdot, -gains.clamp, gains.clamp)
+        info = dict(e_rcm=e_rcm, e_t=e_t, p_rcm=p_rcm, p6=p6, gamma=penetration_angle(p6, p_rcm))
+        return xdot, info

@@ -1,0 +1,74 @@
+"""Shared fixtures. Tests run in float64 (x64) unless marked `float32`; the package itself never
+switches x64 at import time."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "float32: run this test in JAX's default float32")
+    config.addinivalue_line("markers", "slow: longer rollouts (still CPU-friendly)")
+
+
+@pytest.fixture(autouse=True)
+def _precision(request):
+    if request.node.get_closest_marker("float32"):
+        with jax.enable_x64(False):
+            yield
+    else:
+        with jax.enable_x64(True):
+            yield
+
+
+@pytest.fixture
+def params():
+    """The thesis's LWR 4+ parameters in the active precision."""
+    import rcm_jax
+
+    return rcm_jax.lwr4plus()
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
+
+
+def random_states(rng, params, n):
+    """n random (q, qd, qdd) inside the joint and velocity limits, float64 NumPy."""
+    q = rng.uniform(np.asarray(params.q_min), np.asarray(params.q_max), (n, 7))
+    qd = rng.uniform(-1, 1, (n, 7)) * np.asarray(params.qd_max)
+    qdd = rng.uniform(-5, 5, (n, 7))
+    return q, qd, qdd
+
+
+def pinocchio_model(params):
+    """Pinocchio chain built from the DH table inside the tests (independent of rcm_jax's FK).
+
+    Joint i is a revolute about z of a joint frame placed at DH frame i-1; link i's inertia is
+    moved into that frame through the fixed DH part Tz(d_i) Tx(a_i) Rx(alpha_i).
+    """
+    import pinocchio as pin
+
+    a, alpha, d = (np.asarray(v, np.float64) for v in (params.a, params.alpha, params.d))
+    model = pin.Model()
+    parent, placement = 0, np.eye(4)
+    for i in range(7):
+        jid = model.addJoint(
+            parent, pin.JointModelRZ(), pin.SE3(placement[:3, :3], placement[:3, 3]), f"j{i + 1}"
+        )
+        ca, sa = np.cos(alpha[i]), np.sin(alpha[i])
+        F = np.array([[1, 0, 0, a[i]], [0, ca, -sa, 0], [0, sa, ca, d[i]], [0, 0, 0, 1.0]])
+        com = F[:3, :3] @ np.asarray(params.com[i], np.float64) + F[:3, 3]
+        inertia = F[:3, :3] @ np.asarray(params.inertia[i], np.float64) @ F[:3, :3].T
+        model.appendBodyToJoint(jid, pin.Inertia(float(params.mass[i]), com, inertia), pin.SE3.Identity())
+        frame_parent = model.addFrame(
+            pin.Frame(f"dh{i + 1}", jid, 0, pin.SE3(F[:3, :3], F[:3, 3]), pin.FrameType.OP_FRAME)
+        )
+        del frame_parent
+        parent, placement = jid, F
+    model.gravity.linear = np.asarray(params.gravity_base, np.float64)
+    model.damping[:] = np.asarray(params.viscous_friction, np.float64)
+    return model
