@@ -8,8 +8,17 @@ import sys
 
 def _cmd_demo(args) -> int:
     from rcm_jax.experiments import run_kinematic
+    from rcm_jax.reproduce import run_reproduce
 
     run_kinematic(args.out + "/kinematic")
+    run_reproduce(args.out + "/thesis", backend=args.backend)
+    return 0
+
+
+def _cmd_reproduce(args) -> int:
+    from rcm_jax.reproduce import run_reproduce
+
+    run_reproduce(args.out, backend=args.backend, quick=args.quick)
     return 0
 
 
@@ -54,7 +63,15 @@ def main(argv=None) -> int:
 
     p = sub.add_parser("demo", help="the main job: kinematic RCM experiment on the CPU")
     p.add_argument("--out", default="results", help="results directory (default: results)")
+    p.add_argument("--backend", choices=("model", "mjx"), default="model")
     p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("reproduce", help="thesis chapters 5-6 in closed loop -> results/thesis")
+    p.add_argument("--out", default="results/thesis")
+    p.add_argument("--backend", choices=("model", "mjx"), default="model",
+                   help="physics: rcm_jax's own dynamics (CPU default) or MuJoCo MJX")
+    p.add_argument("--quick", action="store_true", help="10x shorter runs (smoke test)")
+    p.set_defaults(func=_cmd_reproduce)
 
     p = sub.add_parser("kinematic", help="thesis section 5.2 kinematic RCM experiment")
     p.add_argument("--out", default="results/kinematic")

@@ -132,8 +132,8 @@ mass_matrix = crba
 
 def mass_matrix_dot_qd(params: ArmParams, q, qd) -> jax.Array:
     """Bdot(q, qd) qd: (7,) N*m, by forward-mode differentiation `jax.jvp` of B along qd."""
-    q = jnp.asarray(q)
-    qd = jnp.asarray(qd)
+    q = check_shape("q", q, (7,))
+    qd = check_shape("qd", qd, (7,))
     _, Bdot = jax.jvp(lambda x: crba(params, x), (q,), (qd,))
     return Bdot @ qd
 
@@ -183,6 +183,9 @@ def forward_dynamics(
         f_ext = check_shape("f_ext", f_ext, (3,))
         frames = forward_kinematics(params, q)
         T = frames[link]
-        point = T[:3, 3] if point_local is None else T[:3, :3] @ point_local + T[:3, 3]
+        if point_local is None:
+            point = T[:3, 3]
+        else:
+            point = T[:3, :3] @ check_shape("point_local", point_local, (3,)) + T[:3, 3]
         rhs = rhs + point_jacobian(frames, link, point)[:3].T @ f_ext
     return jnp.linalg.solve(crba(params, q), rhs)

@@ -190,3 +190,39 @@ def load_model(path: str | Path | None = None, constraint_free: bool = False):
         model.jnt_limited[:] = 0
         model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
     return model
+
+
+def read_inertials(path: str | Path | None = None) -> dict[str, np.ndarray]:
+    """The inertial parameters written into the MJCF, as exact decimals (float64).
+
+    Returns dict(mass (7,), com (7, 3), inertia (7, 3, 3)) of bodies link1..link7, in the DH frames.
+    """
+    import xml.etree.ElementTree as ET
+
+    path = path or model_path()
+    if path is None:
+        raise FileNotFoundError("mjcf/lwr4plus.xml not found; run `rcm-jax mjcf` to write it")
+    root = ET.parse(path).getroot()
+    mass, com, inertia = [], [], []
+    for i in range(7):
+        body = root.find(f".//body[@name='link{i + 1}']")
+        if body is None:
+            raise ValueError(f"{path}: body link{i + 1} missing")
+        el = body.find("inertial")
+        mass.append(float(el.get("mass")))
+        com.append([float(v) for v in el.get("pos").split()])
+        xx, yy, zz, xy, xz, yz = (float(v) for v in el.get("fullinertia").split())
+        inertia.append([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+    return dict(mass=np.array(mass), com=np.array(com), inertia=np.array(inertia))
+
+
+def consistent_params(params: ArmParams, path: str | Path | None = None) -> ArmParams:
+    """`params` with the MJCF's (physically consistent) inertial parameters, in params' dtype.
+
+    This is the simulated arm of the closed loop: the same body parameters that MuJoCo uses.
+    """
+    import jax.numpy as jnp
+
+    values = read_inertials(path)
+    dtype = params.mass.dtype
+    return params.replace(**{k: jnp.asarray(v, dtype) for k, v in values.items()})

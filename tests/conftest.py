@@ -63,7 +63,8 @@ def pinocchio_model(params):
         F = np.array([[1, 0, 0, a[i]], [0, ca, -sa, 0], [0, sa, ca, d[i]], [0, 0, 0, 1.0]])
         com = F[:3, :3] @ np.asarray(params.com[i], np.float64) + F[:3, 3]
         inertia = F[:3, :3] @ np.asarray(params.inertia[i], np.float64) @ F[:3, :3].T
-        model.appendBodyToJoint(jid, pin.Inertia(float(params.mass[i]), com, inertia), pin.SE3.Identity())
+        body = pin.Inertia(float(params.mass[i]), com, inertia)
+        model.appendBodyToJoint(jid, body, pin.SE3.Identity())
         frame_parent = model.addFrame(
             pin.Frame(f"dh{i + 1}", jid, 0, pin.SE3(F[:3, :3], F[:3, 3]), pin.FrameType.OP_FRAME)
         )

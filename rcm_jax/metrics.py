@@ -1,0 +1,97 @@
+"""Summary figures of one closed-loop trajectory (pure JAX, vmappable over a batch).
+
+Windows: RCM metrics use `t >= settle_time`; estimation metrics additionally wait for the
+observer, `t >= t_on + 5 / min(K_0)` (five time constants of the slowest channel).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from rcm_jax.scenario import Scenario
+from rcm_jax.sim import Trajectory
+
+MAX_LAG_S = 0.5  # s, largest estimation lag searched
+
+
+class Metrics(NamedTuple):
+    rcm_error_max: jax.Array  # () m, after settle_time
+    rcm_error_rms: jax.Array  # () m
+    estimation_rms: jax.Array  # () N, |f_hat - f_ext| RMS after the observer settled
+    estimation_rms_rel: jax.Array  # () estimation_rms / force scale
+    estimation_rms_axis_rel: jax.Array  # (3,) per world axis, relative to the force scale
+    estimation_lag: jax.Array  # () s, shift of f_ext that best matches f_hat
+    force_scale: jax.Array  # () N, the profile's amplitude (or the contact force RMS)
+    contact_force_rms: jax.Array  # () N, |f_ext| RMS after settle_time
+    contact_force_peak: jax.Array  # () N
+    joint_limit_margin: jax.Array  # () rad, smallest distance to a joint limit over the run
+    diverged: jax.Array  # () bool
+
+
+def _masked_mean(x, mask):
+    w = mask.astype(x.dtype)
+    while w.ndim < x.ndim:
+        w = w[..., None]
+    return jnp.sum(jnp.where(w > 0, x, 0.0), axis=0) / jnp.maximum(jnp.sum(w, axis=0), 1.0)
+
+
+def trajectory_metrics(traj: Trajectory, sc: Scenario, q_min, q_max) -> Metrics:
+    """Metrics of one trajectory. q_min, q_max: (7,) rad joint limits."""
+    traj = jax.tree_util.tree_map(jnp.asarray, traj)
+    t = traj.t
+    settled = t >= sc.settle_time
+    obs_start = jnp.maximum(sc.settle_time, sc.force.t_on + 5.0 / jnp.min(sc.K_0))
+    estimating = t >= obs_start
+    rcm_max = jnp.max(jnp.where(settled, traj.e_rcm, 0.0))
+    rcm_rms = jnp.sqrt(_masked_mean(traj.e_rcm**2, settled))
+    err = traj.f_hat - traj.f_ext
+    est_axis = jnp.sqrt(_masked_mean(err**2, estimating))
+    est = jnp.sqrt(jnp.sum(est_axis**2))
+    f_norm = jnp.linalg.norm(traj.f_ext, axis=-1)
+    contact_rms = jnp.sqrt(_masked_mean(f_norm**2, settled))
+    scale = jnp.where(sc.force.amplitude > 0, sc.force.amplitude, contact_rms)
+    scale = jnp.maximum(scale, 1e-9)
+    # lag: the shift k (samples) minimising |f_hat[i] - f_ext[i - k]|^2 over the window
+    dt_log = sc.dt * sc.log_every
+    n_lag = max(1, int(MAX_LAG_S / dt_log))
+    idx = jnp.arange(t.shape[0])
+
+    def misfit(k):
+        shifted = traj.f_ext[jnp.clip(idx - k, 0, None)]
+        ok = estimating & (idx - k >= 0)
+        return jnp.sum(_masked_mean((traj.f_hat - shifted) ** 2, ok))
+
+    lag = jnp.argmin(jax.vmap(misfit)(jnp.arange(n_lag))) * dt_log
+    margin = jnp.min(jnp.minimum(traj.q - q_min, q_max - traj.q))
+    diverged = traj.diverged[-1] | ~jnp.all(jnp.isfinite(traj.q))
+    return Metrics(
+        rcm_error_max=rcm_max,
+        rcm_error_rms=rcm_rms,
+        estimation_rms=est,
+        estimation_rms_rel=est / scale,
+        estimation_rms_axis_rel=est_axis / scale,
+        estimation_lag=lag,
+        force_scale=scale,
+        contact_force_rms=contact_rms,
+        contact_force_peak=jnp.max(jnp.where(settled, f_norm, 0.0)),
+        joint_limit_margin=margin,
+        diverged=diverged,
+    )
+
+
+def batch_metrics(traj: Trajectory, scenarios: Scenario, q_min, q_max) -> Metrics:
+    """`trajectory_metrics` over a batch (leading axis on both)."""
+    return jax.vmap(trajectory_metrics, in_axes=(0, 0, None, None))(traj, scenarios, q_min, q_max)
+
+
+def summarize(values, diverged):
+    """Mean of a batch of metric values over the members that did not diverge (NaN if none)."""
+    keep = ~jnp.asarray(diverged)
+    v = jnp.asarray(values)
+    w = keep.reshape(keep.shape + (1,) * (v.ndim - 1)).astype(v.dtype)
+    total = jnp.sum(jnp.where(w > 0, v, 0.0), axis=0)
+    count = jnp.sum(w, axis=0)
+    return jnp.where(count > 0, total / jnp.maximum(count, 1.0), jnp.nan)

@@ -1,0 +1,77 @@
+"""Generalized-momentum observer and force estimation (thesis chapter 4).
+
+The residual `r = K0 (p - p_hat)` with `p = B(q) qd` and `p_hat' = tau - beta(q, qd) + r`
+(eq. 4.10 in momentum-estimate form: no growing integrals, float32-safe) is a first-order filter
+of the external joint torque, `r' = K0 (tau_ext - r)`. The discrete update
+`p_hat += dt (tau - beta + r)` is stable for `K0_i dt < 2` and free of ringing for `K0_i dt < 1`.
+Unlike the thesis code, `p_hat(0) = B(q0) qd0`, so a start in motion produces no false residual.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rcm_jax.dynamics import beta, crba
+from rcm_jax.params import ArmParams
+
+
+class ObserverState(NamedTuple):
+    p_hat: jax.Array  # (7,) N*m*s, estimate of the generalized momentum B(q) qd
+    r: jax.Array  # (7,) N*m, residual = estimate of the external joint torque
+
+
+def check_observer_gain(K0, dt, name: str = "K_0") -> None:
+    """Raise ValueError unless every K0_i dt lies in (0, 2) (concrete values only)."""
+    k = np.asarray(K0, dtype=np.float64) * float(dt)
+    if np.any(~np.isfinite(k)) or np.any(k <= 0) or np.any(k >= 2):
+        i = int(np.argmax((k <= 0) | (k >= 2) | ~np.isfinite(k)))
+        raise ValueError(
+            f"{name}[{i}] * dt = {k[i]:.4g}: the discrete momentum observer needs 0 < K0_i dt < 2 "
+            "to be stable (and < 1 to be free of ringing)"
+        )
+
+
+def observer_init(params: ArmParams, q0, qd0) -> ObserverState:
+    """p_hat(0) = B(q0) qd0, r(0) = 0."""
+    q0 = jnp.asarray(q0)
+    return ObserverState(crba(params, q0) @ qd0, jnp.zeros_like(q0))
+
+
+def observer_update(
+    params: ArmParams, K0, state: ObserverState, q, qd, tau, dt, B=None
+) -> ObserverState:
+    """One sample of the observer.
+
+    Args:
+        K0: (7,) 1/s observer gains; q: (7,) rad, qd: (7,) rad/s measured; tau: (7,) N*m the
+        commanded joint torque of this sample; dt: () s; B: (7, 7) B(q) if already computed.
+    Returns:
+        the new state; its `r` is the residual of this sample, `K0 (B qd - p_hat)`.
+    """
+    with jax.named_scope("momentum_observer"):
+        B = crba(params, q) if B is None else B
+        r = K0 * (B @ qd - state.p_hat)
+        p_hat = state.p_hat + dt * (tau - beta(params, q, qd) + r)
+        return ObserverState(p_hat, r)
+
+
+def force_from_residual(J_c, r) -> jax.Array:
+    """f_hat = pinv(J_c^T) r (eq. 4.7): J_c (m, 7) contact Jacobian, r (7,) -> (m,).
+
+    m = 3 for a point force (linear RCM Jacobian) or 6 for a wrench (geometric Jacobian of the RCM
+    point: force and moment about it). Least squares through the normal equations of J_c J_c^T.
+    """
+    return jnp.linalg.solve(J_c @ J_c.T, J_c @ r)
+
+
+def force_in_sensor_frame(R_base_7, f_base, p_rcm_base, p_flange_base):
+    """Force and moment at the flange sensor (eq. 4.9), expressed in frame 7.
+
+    Returns (f_7 (3,) N, m_7 (3,) N*m): the moment about the flange of a force at the RCM point.
+    """
+    m_base = jnp.cross(p_rcm_base - p_flange_base, f_base)
+    return R_base_7.T @ f_base, R_base_7.T @ m_base

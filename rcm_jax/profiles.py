@@ -1,0 +1,200 @@
+"""External forces on the tool: pure functions of time (and, for contact, of the tool's state).
+
+Every profile is a pytree of arrays, so a batch of profiles is a pytree with a leading axis and
+`jax.vmap` runs them in one call. All forces are in the world frame, in N, applied at the RCM
+point of the tool (the trocar contact).
+
+Amplitudes used by the shipped scenarios (the thesis prints none; see `DEFAULT_AMPLITUDES`):
+- Breathing at 0.25 Hz (adult resting rate 12-20 /min, i.e. 0.2-0.33 Hz) with a 2 N lateral
+  force, heartbeat at 1.2 Hz (72 bpm) with 0.5 N: lateral forces of a few newtons are what
+  laparoscopic trocars see from the abdominal wall (reported ranges of roughly 0.5-5 N).
+- Trocar contact: abdominal-wall stiffness across the tool 300 N/m and damping 5 N*s/m, with the
+  incision moving 5 mm (breathing, 0.25 Hz) across the tool; abdominal-wall excursions of
+  several millimetres to about a centimetre are typical of quiet breathing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+DEFAULT_AMPLITUDES = dict(
+    constant_N=3.0,
+    square_N=2.0,
+    square_Hz=0.25,
+    breathing_N=2.0,
+    breathing_Hz=0.25,
+    heartbeat_N=0.5,
+    heartbeat_Hz=1.2,
+    contact_stiffness_N_per_m=300.0,
+    contact_damping_Ns_per_m=5.0,
+    incision_motion_m=0.005,
+)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ForceProfile:
+    """A world-frame force `f(t)`: (3,) N, zero before `t_on`, then the sum of
+
+    `constant + square_amp * sign(sin(2 pi square_hz s)) + sine_amp * sin(2 pi sine_hz s)
+    + sine2_amp * sin(2 pi sine2_hz s) + ramp_rate * min(s, ramp_duration)`, s = t - t_on.
+
+    constant, square_amp, sine_amp, sine2_amp: (3,) N; ramp_rate: (3,) N/s;
+    square_hz, sine_hz, sine2_hz: () Hz; ramp_duration, t_on: () s.
+    """
+
+    constant: jax.Array
+    square_amp: jax.Array
+    square_hz: jax.Array
+    sine_amp: jax.Array
+    sine_hz: jax.Array
+    sine2_amp: jax.Array
+    sine2_hz: jax.Array
+    ramp_rate: jax.Array
+    ramp_duration: jax.Array
+    t_on: jax.Array
+
+    def __call__(self, t) -> jax.Array:
+        return force_at(self, t)
+
+    @property
+    def amplitude(self) -> jax.Array:
+        """() N, a scale of the profile: largest possible |f| component bound."""
+        peak = (
+            jnp.abs(self.constant)
+            + jnp.abs(self.square_amp)
+            + jnp.abs(self.sine_amp)
+            + jnp.abs(self.sine2_amp)
+            + jnp.abs(self.ramp_rate) * self.ramp_duration
+        )
+        return jnp.max(peak)
+
+
+def force_at(profile: ForceProfile, t) -> jax.Array:
+    """f(t): (3,) N in the world frame."""
+    s = t - profile.t_on
+    two_pi = 2.0 * jnp.pi
+    f = (
+        profile.constant
+        + profile.square_amp * jnp.sign(jnp.sin(two_pi * profile.square_hz * s))
+        + profile.sine_amp * jnp.sin(two_pi * profile.sine_hz * s)
+        + profile.sine2_amp * jnp.sin(two_pi * profile.sine2_hz * s)
+        + profile.ramp_rate * jnp.clip(s, 0.0, profile.ramp_duration)
+    )
+    return jnp.where(s >= 0.0, f, jnp.zeros_like(f))
+
+
+def no_force(dtype=None) -> ForceProfile:
+    dtype = dtype or jnp.zeros(()).dtype
+    z3, z = jnp.zeros(3, dtype), jnp.zeros((), dtype)
+    return ForceProfile(z3, z3, z, z3, z, z3, z, z3, z, z)
+
+
+def _direction(axis) -> jax.Array:
+    if isinstance(axis, str):
+        try:
+            return jnp.eye(3)["xyz".index(axis)]
+        except ValueError:
+            raise ValueError(f"axis: expected 'x', 'y' or 'z', got {axis!r}") from None
+    return jnp.asarray(axis)
+
+
+def constant(amplitude, axis="x", t_on=0.0, dtype=None) -> ForceProfile:
+    p = no_force(dtype)
+    u = _direction(axis).astype(p.constant.dtype)
+    return dataclasses.replace(p, constant=amplitude * u, t_on=jnp.asarray(t_on, p.t_on.dtype))
+
+
+def square(amplitude, hz, axis="x", t_on=0.0, dtype=None) -> ForceProfile:
+    p = no_force(dtype)
+    u = _direction(axis).astype(p.constant.dtype)
+    return dataclasses.replace(
+        p, square_amp=amplitude * u, square_hz=jnp.asarray(hz, p.t_on.dtype),
+        t_on=jnp.asarray(t_on, p.t_on.dtype),
+    )
+
+
+def sine(amplitude, hz, axis="x", t_on=0.0, dtype=None) -> ForceProfile:
+    """Breathing (0.2-0.3 Hz) or, at 1-1.5 Hz, heartbeat."""
+    p = no_force(dtype)
+    u = _direction(axis).astype(p.constant.dtype)
+    return dataclasses.replace(
+        p, sine_amp=amplitude * u, sine_hz=jnp.asarray(hz, p.t_on.dtype),
+        t_on=jnp.asarray(t_on, p.t_on.dtype),
+    )
+
+
+def breathing_heartbeat(
+    breathing_amp, breathing_hz, heartbeat_amp, heartbeat_hz, axis="x", t_on=0.0, dtype=None
+) -> ForceProfile:
+    p = sine(breathing_amp, breathing_hz, axis, t_on, dtype)
+    u = _direction(axis).astype(p.constant.dtype)
+    return dataclasses.replace(
+        p, sine2_amp=heartbeat_amp * u, sine2_hz=jnp.asarray(heartbeat_hz, p.t_on.dtype)
+    )
+
+
+def ramp(rate, duration, axis="x", t_on=0.0, dtype=None) -> ForceProfile:
+    p = no_force(dtype)
+    u = _direction(axis).astype(p.constant.dtype)
+    return dataclasses.replace(
+        p, ramp_rate=rate * u, ramp_duration=jnp.asarray(duration, p.t_on.dtype),
+        t_on=jnp.asarray(t_on, p.t_on.dtype),
+    )
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TrocarContact:
+    """Spring-damper of the abdominal wall acting across the tool at the incision.
+
+    The incision point moves with breathing: `p_inc(t) = p_inc0 + motion_amp sin(2 pi motion_hz t)`
+    (world, m). The tissue pushes the tool toward the incision across the tool axis only (the tool
+    slides freely along its axis): with `u` the unit tool axis and `P = I - u u^T`,
+    `f = P (stiffness (p_inc - p_c) + damping (v_inc - v_c))` at the tool point p_c closest to
+    p_inc. stiffness: () N/m (0 switches the contact off); damping: () N*s/m;
+    p_inc0: (3,) m; motion_amp: (3,) m; motion_hz: () Hz.
+    """
+
+    stiffness: jax.Array
+    damping: jax.Array
+    p_inc0: jax.Array
+    motion_amp: jax.Array
+    motion_hz: jax.Array
+
+    def incision(self, t):
+        """(p_inc (3,) m, v_inc (3,) m/s) of the true incision point at time t."""
+        w = 2.0 * jnp.pi * self.motion_hz
+        return (
+            self.p_inc0 + self.motion_amp * jnp.sin(w * t),
+            self.motion_amp * w * jnp.cos(w * t),
+        )
+
+
+def no_contact(p_inc0, dtype=None) -> TrocarContact:
+    dtype = dtype or jnp.zeros(()).dtype
+    z = jnp.zeros((), dtype)
+    return TrocarContact(z, z, jnp.asarray(p_inc0, dtype), jnp.zeros(3, dtype), z)
+
+
+def contact_force(contact: TrocarContact, t, p6, p7, v6, v7):
+    """Tissue force on the tool and where it acts.
+
+    Args:
+        t: () s; p6, p7: (3,) m wrist point and tool tip (world); v6, v7: (3,) m/s their velocities.
+    Returns:
+        (f (3,) N world, p_c (3,) m the tool point at the incision, s () fraction along P6 -> P7).
+    """
+    p_inc, v_inc = contact.incision(t)
+    axis = p7 - p6
+    length2 = jnp.dot(axis, axis)
+    s = jnp.dot(p_inc - p6, axis) / length2
+    p_c = p6 + s * axis
+    v_c = v6 + s * (v7 - v6)
+    u = axis / jnp.sqrt(length2)
+    across = jnp.eye(3, dtype=p6.dtype) - jnp.outer(u, u)
+    f = across @ (contact.stiffness * (p_inc - p_c) + contact.damping * (v_inc - v_c))
+    return f, p_c, s

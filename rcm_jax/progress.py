@@ -1,0 +1,46 @@
+"""A pluggable text progress bar, fed from inside compiled rollouts by `jax.debug.callback`.
+
+The numerics never depend on it: `set_reporter(None)` silences it, `set_reporter(fn)` plugs in
+another sink, `fn(done_fraction)`.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+
+class TextBar:
+    """`label [######......]  45%  ETA 12 s` on stderr, redrawn in place."""
+
+    def __init__(self, label: str = "", width: int = 30, stream=None):
+        self.label, self.width = label, width
+        self.stream = stream or sys.stderr
+        self.start = time.perf_counter()
+
+    def __call__(self, fraction: float):
+        fraction = float(min(max(fraction, 0.0), 1.0))
+        elapsed = time.perf_counter() - self.start
+        eta = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
+        n = int(round(self.width * fraction))
+        bar = "#" * n + "." * (self.width - n)
+        end = "\n" if fraction >= 1.0 else ""
+        self.stream.write(f"\r{self.label} [{bar}] {100 * fraction:5.1f}%  ETA {eta:5.0f} s{end}")
+        self.stream.flush()
+
+
+_reporter = None
+
+
+def set_reporter(fn) -> None:
+    """Install `fn(fraction)` as the sink of rollout progress (None: silent)."""
+    global _reporter
+    _reporter = fn
+
+
+def _report(i, n):
+    if _reporter is not None:
+        # under vmap the callback sees the batch of indices; report the slowest member
+        _reporter((float(np.min(np.asarray(i))) + 1.0) / float(np.max(np.asarray(n))))

@@ -1,0 +1,236 @@
+"""`rcm-jax reproduce`: the experiments of thesis chapters 5-6 in closed loop -> results/thesis/.
+
+Each experiment is one compiled rollout (or one batched rollout) of `rcm_jax.sim`. Force
+experiments start from the converged RCM pose, computed here by the kinematic law from the
+thesis's q0 = 0, so that the approach need not be simulated again for each.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from rcm_jax import plots_thesis, profiles, progress
+from rcm_jax.kinematic_sim import simulate_kinematic, thesis_kinematic_scenario
+from rcm_jax.metrics import Metrics, batch_metrics, trajectory_metrics
+from rcm_jax.params import lwr4plus, thesis_scenario_table
+from rcm_jax.scenario import make_scenario
+from rcm_jax.sim import simulate, simulate_batch, stack
+
+A = profiles.DEFAULT_AMPLITUDES
+K_REACT = 0.05  # m/(N*s), admittance gain of the reaction experiment
+
+
+def converged_pose(params) -> list[float]:
+    """Joint positions after the kinematic approach from q0 = 0 (30 s, thesis gains)."""
+    table = thesis_scenario_table()
+    ks = thesis_kinematic_scenario(params, table)
+    n = int(round(30.0 / ks.dt))
+    lg = simulate_kinematic(params, ks.gains, ks.q0, ks.lam0, ks.schedule, ks.dt, n, n)
+    return np.asarray(lg.q[-1], np.float64).tolist()
+
+
+def _np(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def _metric_row(name: str, m: Metrics) -> dict:
+    m = _np(m)
+    return dict(
+        experiment=name,
+        force_scale_N=float(m.force_scale),
+        estimation_rms_N=float(m.estimation_rms),
+        estimation_rms_rel=float(m.estimation_rms_rel),
+        est_rel_x=float(m.estimation_rms_axis_rel[0]),
+        est_rel_y=float(m.estimation_rms_axis_rel[1]),
+        estimation_lag_s=float(m.estimation_lag),
+        rcm_error_max_m=float(m.rcm_error_max),
+        rcm_error_rms_m=float(m.rcm_error_rms),
+        contact_force_rms_N=float(m.contact_force_rms),
+        contact_force_peak_N=float(m.contact_force_peak),
+        joint_limit_margin_rad=float(m.joint_limit_margin),
+        diverged=bool(m.diverged),
+    )
+
+
+def run_reproduce(out_dir="results/thesis", backend: str = "model", quick: bool = False, log=print):
+    """Run every experiment; write figures, metrics.md/.csv. `quick` shortens all runs (tests)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    params = lwr4plus()
+    q_min, q_max = params.q_min, params.q_max
+    scale = 0.1 if quick else 1.0
+    rows: list[dict] = []
+    timings: dict[str, float] = {}
+
+    def bar(label):
+        progress.set_reporter(progress.TextBar(label))
+
+    # ---- 5.1-5.4: RCM convergence from q0 = 0 and insertion, closed loop -----------------
+    tt = time.perf_counter()
+    approach, phase = 30.0 * scale, 20.0 * scale
+    sc = make_scenario({
+        "task": {"lambda_schedule": [0.5, 1.0, 0.8, 0.5],
+                 "lambda_schedule_times": [0.0, approach, approach + phase, approach + 2 * phase]},
+        "timing": {"duration": approach + 3 * phase, "log_every": 20, "settle_time": approach},
+        "sim": {"backend": backend},
+    })
+    bar("5.1-5.4 approach + insertion")
+    tr = _np(simulate(sc, progress=True))
+    plots_thesis.insertion(out / "fig5_1-5_4_rcm_insertion.png", tr, np.asarray(sc.schedule_times))
+    rows.append(_metric_row("5.1-5.4 approach from q0=0 and insertion (no force)",
+                            trajectory_metrics(tr, sc, q_min, q_max)))
+    timings["5.1-5.4"] = time.perf_counter() - tt
+
+    q_conv = converged_pose(params)
+    base = {"task": {"q0": q_conv}, "sim": {"backend": backend}}
+
+    def with_(extra):
+        cfg = {k: dict(v) for k, v in base.items()}
+        for k, v in extra.items():
+            cfg.setdefault(k, {}).update(v)
+        return cfg
+
+    # ---- 6.1-6.10: breathing + heartbeat force in x and y --------------------------------
+    tt = time.perf_counter()
+    sc = make_scenario(with_({
+        "force": {"kind": "breathing_heartbeat", "amplitude": A["breathing_N"],
+                  "frequency": A["breathing_Hz"], "amplitude2": A["heartbeat_N"],
+                  "frequency2": A["heartbeat_Hz"], "direction": [0.6, 0.8, 0.0], "t_on": 1.0 * scale},
+        "timing": {"duration": 20.0 * scale, "log_every": 5, "settle_time": 1.0 * scale},
+    }))
+    bar("6.1-6.10 breathing + heartbeat")
+    tr = _np(simulate(sc, progress=True))
+    plots_thesis.residuals(out / "fig6_1-6_7_residual_per_joint.png", tr)
+    plots_thesis.force_xy(out / "fig6_8-6_10_force_xy_error.png", tr)
+    rows.append(_metric_row("6.1-6.10 breathing 2 N @0.25 Hz + heartbeat 0.5 N @1.2 Hz",
+                            trajectory_metrics(tr, sc, q_min, q_max)))
+    timings["6.1-6.10"] = time.perf_counter() - tt
+
+    # ---- 6.11-6.18: constant, square, sine, high-frequency sine; x and y; one batch ------
+    tt = time.perf_counter()
+    kinds = [
+        ("constant", dict(kind="constant", amplitude=A["constant_N"])),
+        ("square", dict(kind="square", amplitude=A["square_N"], frequency=A["square_Hz"])),
+        ("sine", dict(kind="sine", amplitude=A["breathing_N"], frequency=A["breathing_Hz"])),
+        ("hf sine", dict(kind="sine", amplitude=A["heartbeat_N"], frequency=A["heartbeat_Hz"])),
+    ]
+    members, labels = [], []
+    for name, force in kinds:
+        for axis, u in (("x", [1.0, 0.0, 0.0]), ("y", [0.0, 1.0, 0.0])):
+            members.append(make_scenario(with_({
+                "force": dict(force, direction=u, t_on=1.0 * scale),
+                "timing": {"duration": 10.0 * scale, "log_every": 5, "settle_time": 1.0 * scale},
+            })))
+            labels.append(f"{name} {axis}")
+    # unify the ForceProfile structure: every member already shares it (all fields present)
+    batch = stack(members)
+    bar("6.11-6.18 force profiles (batch of 8)")
+    trb = _np(simulate_batch(batch, progress=True))
+    plots_thesis.profiles_grid(out / "fig6_11-6_18_profiles.png", trb, labels)
+    mb = batch_metrics(trb, batch, q_min, q_max)
+    for i, lab in enumerate(labels):
+        rows.append(_metric_row(f"6.11-6.18 {lab}", jax.tree_util.tree_map(lambda x: x[i], mb)))
+    timings["6.11-6.18"] = time.perf_counter() - tt
+
+    # ---- 6.19-6.20: trocar contact with breathing motion, reaction off / on --------------
+    tt = time.perf_counter()
+    contact = {"stiffness": A["contact_stiffness_N_per_m"],
+               "damping": A["contact_damping_Ns_per_m"],
+               "motion_amp": [A["incision_motion_m"], A["incision_motion_m"], 0.0],
+               "motion_hz": A["breathing_Hz"]}
+    contact_runs = {}
+    for mode, extra in (
+        ("off", {}),
+        ("threshold", {}),
+        ("admittance", {"K_react": K_REACT}),
+    ):
+        sc = make_scenario(with_({
+            "contact": contact,
+            "reaction": dict(mode=mode, **extra),
+            "force": {"t_on": 0.0},
+            "timing": {"duration": 20.0 * scale, "log_every": 5, "settle_time": 2.0 * scale},
+        }))
+        bar(f"6.19-6.20 trocar contact, reaction {mode}")
+        tr = _np(simulate(sc, progress=True))
+        contact_runs[mode] = tr
+        rows.append(_metric_row(f"6.19-6.20 trocar contact, reaction {mode}",
+                                trajectory_metrics(tr, sc, q_min, q_max)))
+    plots_thesis.contact(out / "fig6_19-6_20_trocar_contact.png", contact_runs)
+    timings["6.19-6.20"] = time.perf_counter() - tt
+    progress.set_reporter(None)
+
+    wall = time.perf_counter() - t0
+    _write(out, rows, timings, wall, backend, quick)
+    log(f"reproduce: wrote {out}/ in {wall:.1f} s")
+    return rows
+
+
+def _fmt(v):
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return str(v)
+
+
+def _write(out: Path, rows, timings, wall, backend, quick):
+    keys = list(rows[0])
+    with open(out / "metrics.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, keys)
+        w.writeheader()
+        w.writerows(rows)
+    by = {r["experiment"]: r for r in rows}
+    off = next(r for k, r in by.items() if k.endswith("reaction off"))
+    thr = next(r for k, r in by.items() if k.endswith("reaction threshold"))
+    adm = next(r for k, r in by.items() if k.endswith("reaction admittance"))
+    const = [r for k, r in by.items() if "constant" in k]
+    lines = [
+        "# Thesis experiments in closed loop (chapters 5-6)",
+        "",
+        f"Command: `rcm-jax reproduce{' --quick' if quick else ''}` (backend `{backend}`, "
+        f"device {jax.devices()[0]}, JAX {jax.__version__}); wall time {wall:.0f} s "
+        "(" + ", ".join(f"{k}: {v:.0f} s" for k, v in timings.items()) + ").",
+        "",
+        "Settings: the thesis's gains (K_RCM = K_t = 0.5, K_lambda = 0.5, clamp 0.5, "
+        "K_0 = 10 /s), dt = 1 ms, computed-torque joint control K_P = 2500 /s^2, K_D = 100 /s, "
+        "exact model, no encoder noise. The thesis prints no force amplitudes; those used are "
+        f"constant {A['constant_N']} N, square {A['square_N']} N at {A['square_Hz']} Hz, "
+        f"breathing {A['breathing_N']} N at {A['breathing_Hz']} Hz, heartbeat "
+        f"{A['heartbeat_N']} N at {A['heartbeat_Hz']} Hz, trocar contact "
+        f"{A['contact_stiffness_N_per_m']} N/m and {A['contact_damping_Ns_per_m']} N*s/m "
+        f"with the incision moving {1000 * A['incision_motion_m']:.0f} mm in x and y at "
+        f"{A['breathing_Hz']} Hz (sources in `rcm_jax/profiles.py`).",
+        "",
+        "| " + " | ".join(keys) + " |",
+        "|" + "---|" * len(keys),
+    ]
+    lines += ["| " + " | ".join(_fmt(r[k]) for k in keys) + " |" for r in rows]
+    drop_thr = 100 * (1 - thr["contact_force_rms_N"] / off["contact_force_rms_N"])
+    drop_adm = 100 * (1 - adm["contact_force_rms_N"] / off["contact_force_rms_N"])
+    lines += [
+        "",
+        "## Comparison with the thesis",
+        "",
+        "The thesis shows its results as plots without numbers: the residual 'converged on all of "
+        "the 7 joints', 'the initial estimation is a little bit different from the truth value' "
+        "and then 'gives almost the same force'. The same holds here, quantitatively: a constant "
+        "force is estimated with a relative RMS error of "
+        + ", ".join(f"{100 * r['estimation_rms_rel']:.2f}%" for r in const)
+        + " (x, y) after the observer settles (5/K_0 = 0.5 s), and the error of the periodic "
+        "profiles is dominated by the observer's first-order lag (K_0/(s + K_0), 1/K_0 = 0.1 s): "
+        "the lag column shows it, and the faster heartbeat (1.2 Hz) suffers most. The square "
+        "wave's error comes from its jumps, which a first-order filter cannot follow. "
+        f"With the trocar contact, reaction lowers the contact-force RMS from "
+        f"{off['contact_force_rms_N']:.2f} N to {thr['contact_force_rms_N']:.2f} N "
+        f"(thesis threshold-step, {drop_thr:.0f}% lower) and to "
+        f"{adm['contact_force_rms_N']:.2f} N (admittance K_react = {K_REACT} m/(N*s), "
+        f"{drop_adm:.0f}% lower), at the price of moving the RCM away from the nominal trocar.",
+    ]
+    (out / "metrics.md").write_text("\n".join(lines) + "\n")
+

@@ -1,0 +1,322 @@
+"""Rigid-body dynamics against Pinocchio (built from the DH table, table inertias as they are),
+structural identities of the joint-space model, autodiff and finite differences."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pinocchio as pin
+import pytest
+from conftest import pinocchio_model, random_states
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+import rcm_jax
+
+N_STATES = 16
+
+
+def _batched(fn, n_state_args):
+    # Eager vmap, not jit: on a 2-core CPU each XLA compile of a 7-link recursion costs ~2 s,
+    # while eager dispatch reuses the per-primitive cache across all tests (~0.1 s a call).
+    return jax.vmap(fn, in_axes=(None,) + (0,) * n_state_args)
+
+
+_rnea = _batched(rcm_jax.rnea, 3)
+_crba = _batched(rcm_jax.crba, 1)
+_mass_ne = _batched(rcm_jax.mass_matrix_ne, 1)
+_coriolis = _batched(rcm_jax.coriolis_torque, 2)
+_C = _batched(rcm_jax.coriolis_matrix, 2)
+_gravity = _batched(rcm_jax.gravity_torque, 1)
+_beta = _batched(rcm_jax.beta, 2)
+_bdot_qd = _batched(rcm_jax.mass_matrix_dot_qd, 2)
+_fd = _batched(rcm_jax.forward_dynamics, 3)
+
+
+def _bdot(params, q, qd):
+    """Bdot(q, qd) by forward-mode differentiation of crba along qd (one arm)."""
+    return jax.jvp(lambda x: rcm_jax.crba(params, x), (q,), (qd,))[1]
+
+
+_Bdot = jax.vmap(_bdot, in_axes=(None, 0, 0))
+
+
+def assert_rel(actual, desired, rtol, what=""):
+    """|actual - desired| <= rtol * max|desired| (relative to the scale of the quantity)."""
+    actual, desired = np.asarray(actual), np.asarray(desired)
+    scale = np.abs(desired).max()
+    assert scale > 0, what
+    err = np.abs(actual - desired).max()
+    assert err <= rtol * scale, f"{what}: max error {err:.3e} vs scale {scale:.3e}"
+
+
+# Pinocchio and rcm_jax run different recursions in float64: torques of ~50 N*m agree to ~1e-14
+# relative; 1e-9 is the brief's bound and leaves a wide margin.
+RTOL_PIN = 1e-9
+
+
+@pytest.fixture
+def states(params, rng):
+    return random_states(rng, params, N_STATES)
+
+
+@pytest.fixture
+def pin_model(params):
+    model = pinocchio_model(params)
+    return model, model.createData()
+
+
+def _full_from_upper(M):
+    return np.triu(M) + np.triu(M, 1).T
+
+
+# --------------------------------------------------------------------------- vs Pinocchio
+
+
+def test_rnea_matches_pinocchio(params, states, pin_model):
+    model, data = pin_model
+    q, qd, qdd = states
+    tau = np.asarray(_rnea(params, q, qd, qdd))
+    ref = np.stack([pin.rnea(model, data, q[k], qd[k], qdd[k]) for k in range(len(q))])
+    assert np.abs(ref).max() > 10  # the states exercise torques of tens of N*m
+    assert_rel(tau, ref, RTOL_PIN, "rnea")
+
+
+def test_mass_matrices_match_pinocchio_crba(params, states, pin_model):
+    model, data = pin_model
+    q = states[0]
+    ref = np.stack([_full_from_upper(pin.crba(model, data, x)) for x in q])
+    assert_rel(_crba(params, q), ref, RTOL_PIN, "crba")
+    assert_rel(_mass_ne(params, q), ref, RTOL_PIN, "mass_matrix_ne")
+    np.testing.assert_array_equal(rcm_jax.mass_matrix(params, q[0]), rcm_jax.crba(params, q[0]))
+
+
+def test_coriolis_matches_pinocchio(params, states, pin_model):
+    model, data = pin_model
+    q, qd, _ = states
+    C_ref = np.stack([pin.computeCoriolisMatrix(model, data, q[k], qd[k]) for k in range(len(q))])
+    zero = np.zeros(7)
+    model.gravity.linear = np.zeros(3)
+    c_ref = np.stack([pin.rnea(model, data, q[k], qd[k], zero) for k in range(len(q))])
+    # Pinocchio's C is the Christoffel-symbol one for this chain (checked to 1e-15), so the
+    # matrices themselves must agree, not only C qd.
+    assert_rel(_C(params, q, qd), C_ref, RTOL_PIN, "coriolis_matrix")
+    assert_rel(_coriolis(params, q, qd), c_ref, RTOL_PIN, "coriolis_torque")
+
+
+def test_gravity_matches_pinocchio(params, states, pin_model):
+    model, data = pin_model
+    q = states[0]
+    ref = np.stack([pin.computeGeneralizedGravity(model, data, x) for x in q])
+    assert np.abs(ref).max() > 10
+    assert_rel(_gravity(params, q), ref, RTOL_PIN, "gravity_torque")
+
+
+def test_forward_dynamics_matches_pinocchio_aba_with_external_force(params, states, pin_model):
+    """A point force on link 7 enters as J^T f; Pinocchio gets it as a spatial force on joint 7
+    (the joint frame sits at DH frame 6 turned by q7), expressed in that frame about its origin."""
+    model, data = pin_model
+    q, qd, _ = states
+    rng = np.random.default_rng(7)
+    tau = rng.uniform(-20, 20, q.shape)
+    f_base = np.array([3.0, -2.0, 5.0])  # N, base frame
+    point7 = np.array([0.01, -0.02, 0.308])  # m, DH frame 7 (near the tool tip)
+    qdd = np.asarray(
+        jax.vmap(
+            lambda a, b, c: rcm_jax.forward_dynamics(
+                params, a, b, c, f_ext=f_base, link=7, point_local=jnp.asarray(point7)
+            )
+        )(q, qd, tau)
+    )
+    fid = model.getFrameId("dh7")
+    for k in range(len(q)):
+        pin.forwardKinematics(model, data, q[k])
+        pin.updateFramePlacements(model, data)
+        T7 = data.oMf[fid].homogeneous
+        p_base = T7[:3, :3] @ point7 + T7[:3, 3]
+        oMi = data.oMi[7]
+        R, o = oMi.rotation, oMi.translation
+        fext = [pin.Force.Zero() for _ in range(model.njoints)]
+        fext[7] = pin.Force(R.T @ f_base, R.T @ np.cross(p_base - o, f_base))
+        ref = pin.aba(model, data, q[k], qd[k], tau[k], fext)
+        assert_rel(qdd[k], ref, RTOL_PIN, f"aba state {k}")
+
+
+# --------------------------------------------------------------------------- structure
+
+
+@settings(
+    max_examples=25,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
+@given(u=arrays(np.float64, 7, elements=st.floats(0.0, 1.0)))
+def test_mass_matrix_symmetric_positive_definite(params, u):
+    q = np.asarray(params.q_min) + u * (np.asarray(params.q_max) - np.asarray(params.q_min))
+    B = np.asarray(rcm_jax.crba(params, q))
+    np.testing.assert_array_equal(B, B.T)  # built symmetric by construction
+    # Smallest eigenvalue of the LWR's B is ~1e-3 kg*m^2 (wrist links); require a clear margin
+    # over float64 round-off of the ~1 kg*m^2 entries.
+    assert np.linalg.eigvalsh(B).min() > 1e-6
+    np.testing.assert_allclose(rcm_jax.mass_matrix_ne(params, q), B, rtol=0, atol=1e-13)
+
+
+def test_coriolis_matrix_times_qd_is_coriolis_torque(params, states):
+    q, qd, _ = states
+    Cqd = np.einsum("kij,kj->ki", _C(params, q, qd), qd)
+    assert_rel(Cqd, _coriolis(params, q, qd), 1e-12, "C qd")  # two algorithms, round-off
+
+
+def test_bdot_minus_2c_skew_symmetric(params, states):
+    q, qd, _ = states
+    N = np.asarray(_Bdot(params, q, qd)) - 2 * np.asarray(_C(params, q, qd))
+    scale = np.abs(np.asarray(_Bdot(params, q, qd))).max()
+    # Exact identity; only round-off of the autodiff sums remains (~1e-16 relative).
+    np.testing.assert_allclose(N + np.swapaxes(N, 1, 2), 0, atol=1e-12 * scale)
+
+
+def test_mass_matrix_dot_qd_matches_central_differences(params, states):
+    q, qd, _ = states
+    h = 1e-6
+    fd = (_crba(params, q + h * qd) - _crba(params, q - h * qd)) / (2 * h)
+    ref = np.einsum("kij,kj->ki", fd, qd)
+    # truncation h^2 |B'''| qd^3 ~ 1e-11, round-off 1e-16/h ~ 1e-10 (relative to ~1 kg*m^2/s)
+    assert_rel(_bdot_qd(params, q, qd), ref, 1e-7, "Bdot qd")
+
+
+def test_beta_equals_g_minus_ct_qd(params, states):
+    q, qd, _ = states
+    ref = np.asarray(_gravity(params, q)) - np.einsum("kji,kj->ki", _C(params, q, qd), qd)
+    assert_rel(_beta(params, q, qd), ref, 1e-12, "beta")
+    # With friction, beta = n - Bdot qd keeps eta*qd (eq. 4.2: n includes friction).
+    eta = jnp.linspace(0.5, 2.0, 7)
+    pf = params.replace(viscous_friction=eta)
+    assert_rel(_beta(pf, q, qd), ref + np.asarray(eta) * qd, 1e-12, "beta with friction")
+
+
+def test_forward_dynamics_inverts_rnea(params, states):
+    q, qd, qdd = states
+    tau = _rnea(params, q, qd, qdd)
+    # B is well conditioned (cond ~1e3 within the limits): qdd recovered to ~1e-12 relative.
+    assert_rel(_fd(params, q, qd, tau), qdd, 1e-10, "forward_dynamics(rnea)")
+
+
+def test_forward_dynamics_with_external_force_balances(params, states):
+    """B qdd + c + g = tau + J^T f for a point force at a point of link 7."""
+    q, qd, _ = states
+    rng = np.random.default_rng(3)
+    tau = rng.uniform(-20, 20, q.shape)
+    f = jnp.array([-4.0, 1.5, 2.5])
+    point = jnp.array([0.0, 0.0, 0.2])
+
+    def residual(q, qd, tau):
+        qdd = rcm_jax.forward_dynamics(params, q, qd, tau, f_ext=f, link=7, point_local=point)
+        J = rcm_jax.geometric_jacobian(params, q, link=7, point_local=point)[:3]
+        lhs = rcm_jax.crba(params, q) @ qdd + rcm_jax.rnea(params, q, qd, jnp.zeros(7))
+        return lhs, tau + J.T @ f
+
+    lhs, rhs = jax.vmap(residual)(q, qd, tau)
+    assert_rel(lhs, rhs, 1e-12, "external force balance")
+    # and the force does change the motion (J^T f is not lost)
+    qdd_free = _fd(params, q, qd, tau)
+    qdd_f = jax.vmap(lambda a, b, c: rcm_jax.forward_dynamics(params, a, b, c, f, 7, point))(
+        q, qd, tau
+    )
+    assert np.abs(np.asarray(qdd_f - qdd_free)).max() > 1e-2
+
+
+def test_viscous_friction_enters_as_eta_qd(params, states):
+    q, qd, qdd = states
+    eta = jnp.array([1.0, 2.0, 0.5, 0.7, 0.3, 0.2, 0.1])
+    pf = params.replace(viscous_friction=eta)
+    diff = np.asarray(_rnea(pf, q, qd, qdd)) - np.asarray(_rnea(params, q, qd, qdd))
+    np.testing.assert_allclose(diff, np.asarray(eta) * qd, atol=1e-12)  # 50 N*m round-off
+    no_fric = jax.vmap(lambda a, b, c: rcm_jax.rnea(pf, a, b, c, friction=False))(q, qd, qdd)
+    np.testing.assert_allclose(no_fric, _rnea(params, q, qd, qdd), atol=1e-12)
+    # forward dynamics sees the friction: B qdd = tau - c - g - eta qd
+    tau = _rnea(pf, q, qd, qdd)
+    assert_rel(_fd(pf, q, qd, tau), qdd, 1e-10, "forward_dynamics with friction")
+
+
+def test_repeated_calls_recompute_from_state(params, states, pin_model):
+    """The thesis's C++ kept the first call's rotations; each call here must use its own state."""
+    model, data = pin_model
+    q, qd, qdd = (x[:2] for x in states)
+    first = np.asarray(rcm_jax.rnea(params, q[0], qd[0], qdd[0]))
+    second = np.asarray(rcm_jax.rnea(params, q[1], qd[1], qdd[1]))
+    again = np.asarray(rcm_jax.rnea(params, q[0], qd[0], qdd[0]))
+    np.testing.assert_array_equal(again, first)
+    assert_rel(second, pin.rnea(model, data, q[1], qd[1], qdd[1]), RTOL_PIN, "second call")
+    assert np.abs(second - first).max() > 1.0
+    jitted = jax.jit(rcm_jax.rnea)
+    np.testing.assert_allclose(jitted(params, q[0], qd[0], qdd[0]), first, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(jitted(params, q[1], qd[1], qdd[1]), second, rtol=0, atol=1e-12)
+
+
+def test_wrong_shapes_raise_naming_argument(params):
+    z7 = jnp.zeros(7)
+    with pytest.raises(ValueError, match="^q:"):
+        rcm_jax.rnea(params, jnp.zeros(6), z7, z7)
+    with pytest.raises(ValueError, match="^qd:"):
+        rcm_jax.rnea(params, z7, jnp.zeros(8), z7)
+    with pytest.raises(ValueError, match="^qdd:"):
+        rcm_jax.rnea(params, z7, z7, jnp.zeros((7, 1)))
+    with pytest.raises(ValueError, match="^tau:"):
+        rcm_jax.forward_dynamics(params, z7, z7, jnp.zeros(6))
+    with pytest.raises(ValueError, match="^f_ext:"):
+        rcm_jax.forward_dynamics(params, z7, z7, z7, f_ext=jnp.zeros(6))
+
+
+def test_forward_dynamics_bad_point_local_raises_value_error(params):
+    z7 = jnp.zeros(7)
+    with pytest.raises(ValueError, match="point_local"):
+        rcm_jax.forward_dynamics(params, z7, z7, z7, f_ext=jnp.ones(3), point_local=jnp.ones(2))
+
+
+def test_mass_matrix_dot_qd_wrong_shape_names_argument(params):
+    with pytest.raises(ValueError, match="^qd:"):
+        rcm_jax.mass_matrix_dot_qd(params, jnp.zeros(7), jnp.zeros(6))
+
+
+# --------------------------------------------------------------------------- precision, gradients
+
+
+@pytest.mark.float32
+def test_float32_rnea_and_mass_matrix_agree_with_x64(rng):
+    p32 = rcm_jax.lwr4plus()
+    q, qd, qdd = random_states(rng, p32, N_STATES)
+    tau32 = np.asarray(_rnea(p32, *(jnp.asarray(x, jnp.float32) for x in (q, qd, qdd))))
+    B32 = np.asarray(_crba(p32, jnp.asarray(q, jnp.float32)))
+    assert tau32.dtype == np.float32
+    with jax.enable_x64(True):
+        p64 = rcm_jax.lwr4plus()
+        tau64 = np.asarray(_rnea(p64, q, qd, qdd))
+        B64 = np.asarray(_crba(p64, q))
+    # float32 eps 1.2e-7 times ~50 N*m torques through a 7-link recursion: measured ~2e-6 N*m;
+    # 1e-5 relative to the largest torque (~5e-4 N*m) is the float32 contract.
+    assert_rel(tau32, tau64, 1e-5, "float32 rnea")
+    assert_rel(B32, B64, 1e-5, "float32 crba")
+
+
+def test_grad_of_rnea_scalar_matches_central_differences(params, states):
+    q, qd, qdd = (jnp.asarray(x[0]) for x in states)
+    w = jnp.linspace(-1.0, 1.0, 7)
+
+    def scalar(x):  # x = [q; qd]
+        tau = rcm_jax.rnea(params, x[:7], x[7:], qdd)
+        return jnp.dot(w, tau) + 0.01 * jnp.sum(tau**2)
+
+    x = jnp.concatenate([q, qd])
+    grad = np.asarray(jax.grad(scalar)(x))
+    assert np.all(np.isfinite(grad))
+    h = 1e-6
+    E = h * jnp.eye(14)
+    # one arm at a time: reuses the eager per-primitive cache of the other tests (a vmapped or
+    # jitted batch would compile anew, seconds on a small CPU)
+    fd = np.array([(scalar(x + e) - scalar(x - e)) / (2 * h) for e in E])
+    # central differences: h^2 truncation ~1e-10, round-off eps*|s|/h ~ 1e-9 for |s| ~ 10
+    scale = max(np.abs(grad).max(), 1.0)
+    np.testing.assert_allclose(grad, fd, atol=1e-6 * scale)
+    assert np.abs(grad).max() > 1.0  # a non-trivial gradient

@@ -1,0 +1,180 @@
+"""The MJCF model: regenerated from the fitted consistent parameters it equals the committed file,
+and MuJoCo C's dynamics on it equal rcm_jax's with the thesis's (inconsistent) table."""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from conftest import random_states
+
+import rcm_jax
+from rcm_jax.identification import physically_consistent
+from rcm_jax.mjcf import load_model, mjcf_xml, model_path
+
+N_STATES = 16
+
+
+@pytest.fixture(scope="module")
+def consistent():
+    """(table params, consistent params, report), fitted once in x64 (~10 s)."""
+    with jax.enable_x64(True):
+        table = rcm_jax.lwr4plus()
+        fitted, report = physically_consistent(table, return_report=True)
+    return table, fitted, report
+
+
+@pytest.fixture(scope="module")
+def committed_path():
+    path = model_path()
+    assert path is not None, "mjcf/lwr4plus.xml is missing from the checkout"
+    return path
+
+
+def _numbers(text):
+    try:
+        return np.array([float(t) for t in text.split()])
+    except ValueError:
+        return None
+
+
+def _assert_same_tree(a: ET.Element, b: ET.Element, where="mujoco"):
+    assert a.tag == b.tag, f"{where}: tag {a.tag!r} != {b.tag!r}"
+    assert sorted(a.attrib) == sorted(b.attrib), f"{where}: attributes differ"
+    for key, va in a.attrib.items():
+        vb = b.attrib[key]
+        na, nb = _numbers(va), _numbers(vb)
+        if na is None or nb is None or len(na) != len(nb) or na.size == 0:
+            assert va == vb, f"{where}/@{key}: {va!r} != {vb!r}"
+        else:
+            # The fit is deterministic up to floating-point reassociation across machines: the
+            # inertial numbers agree to ~1e-12 relative; geometry/limits are identical.
+            np.testing.assert_allclose(na, nb, rtol=1e-9, atol=1e-14, err_msg=f"{where}/@{key}")
+    ca, cb = list(a), list(b)
+    assert [c.tag for c in ca] == [c.tag for c in cb], f"{where}: children differ"
+    for i, (x, y) in enumerate(zip(ca, cb, strict=True)):
+        _assert_same_tree(x, y, f"{where}/{x.tag}[{x.attrib.get('name', i)}]")
+
+
+def test_regenerated_mjcf_equals_committed(consistent, committed_path):
+    _, fitted, _ = consistent
+    with jax.enable_x64(True):
+        text = mjcf_xml(fitted)
+    _assert_same_tree(ET.fromstring(text), ET.parse(committed_path).getroot())
+
+
+def test_mj_inverse_equals_rnea_of_table(params, rng):
+    """The committed MJCF carries the consistent inertias, the table's joint-space dynamics."""
+    model = load_model(constraint_free=True)
+    data = mujoco.MjData(model)
+    q, qd, qdd = random_states(rng, params, N_STATES)
+    tau = np.asarray(jax.vmap(lambda a, b, c: rcm_jax.rnea(params, a, b, c))(q, qd, qdd))
+    B = np.asarray(jax.vmap(lambda a: rcm_jax.crba(params, a))(q))
+    M = np.zeros((7, 7))
+    for k in range(N_STATES):
+        data.qpos[:], data.qvel[:], data.qacc[:] = q[k], qd[k], qdd[k]
+        mujoco.mj_inverse(model, data)
+        # The fit matches every identifiable combination; torques of ~50 N*m agree to ~1e-13.
+        np.testing.assert_allclose(data.qfrc_inverse, tau[k], rtol=0, atol=1e-9 * np.abs(tau).max())
+        mujoco.mj_fullM(model, data, M)
+        np.testing.assert_allclose(M, B[k], rtol=0, atol=1e-9 * np.abs(B).max())
+    assert np.abs(tau).max() > 10
+
+
+def test_mj_forward_equals_forward_dynamics_of_table(params, rng):
+    model = load_model(constraint_free=True)
+    data = mujoco.MjData(model)
+    q, qd, _ = random_states(rng, params, N_STATES)
+    tau = rng.uniform(-30, 30, (N_STATES, 7))
+    qdd = np.asarray(
+        jax.vmap(lambda a, b, c: rcm_jax.forward_dynamics(params, a, b, c))(q, qd, tau)
+    )
+    for k in range(N_STATES):
+        data.qpos[:], data.qvel[:], data.qfrc_applied[:] = q[k], qd[k], tau[k]
+        mujoco.mj_forward(model, data)
+        # B^-1 amplifies torque round-off by cond(B) ~ 1e3: 1e-8 relative is still strict.
+        np.testing.assert_allclose(data.qacc, qdd[k], rtol=0, atol=1e-8 * np.abs(qdd).max())
+
+
+def test_consistent_params_reproduce_table_torques(consistent, rng):
+    table, fitted, report = consistent
+    assert report.n_identifiable == 43
+    # Report (held-out states of the fit itself): exact up to round-off, on torques of tens of N*m.
+    assert report.max_torque_difference < 1e-8
+    assert report.max_torque > 10
+    with jax.enable_x64(True):
+        q, qd, _ = random_states(rng, table, 64)
+        qdd = rng.uniform(-10, 10, (64, 7))
+
+        def both(a, b, c):
+            return rcm_jax.rnea(table, a, b, c), rcm_jax.rnea(fitted, a, b, c)
+
+        tau_t, tau_f = (np.asarray(x) for x in jax.vmap(both)(q, qd, qdd))
+    assert np.abs(tau_t).max() > 10
+    np.testing.assert_allclose(tau_f, tau_t, rtol=0, atol=1e-8)  # N*m, states the fit never saw
+    # Every link is now physically consistent; kinematics and friction are untouched.
+    assert all(r.consistent for r in rcm_jax.inertia_consistency(fitted))
+    for name in ("a", "alpha", "d", "viscous_friction", "T_world_base", "q_min", "q_max"):
+        np.testing.assert_array_equal(getattr(fitted, name), getattr(table, name))
+
+
+def test_mjcf_of_table_params_raises_naming_links(params):
+    with pytest.raises(ValueError, match="link 1") as err:
+        mjcf_xml(params)
+    msg = str(err.value)
+    for link in (1, 2, 3, 5, 6, 7):
+        assert f"link {link}:" in msg
+    assert "link 4:" not in msg
+
+
+def test_mjcf_options_are_written(consistent):
+    _, fitted, _ = consistent
+    with jax.enable_x64(True):
+        text = mjcf_xml(fitted, trocar_world=(0.1, -0.2, 0.3), timestep=2e-3, joint_limits=False)
+    model = mujoco.MjModel.from_xml_string(text)
+    sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "trocar")
+    np.testing.assert_array_equal(model.site_pos[sid], [0.1, -0.2, 0.3])
+    assert model.opt.timestep == 2e-3
+    assert not model.jnt_limited.any()
+    np.testing.assert_array_equal(model.opt.gravity, np.asarray(fitted.gravity_world))
+
+
+def test_load_model_limits_and_actuators(params):
+    free = load_model(constraint_free=True)
+    assert not free.jnt_limited.any()
+    assert free.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+    default = load_model()
+    assert default.jnt_limited.all()
+    assert not default.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+    # Limits are written with the TOML's digits: exact equality.
+    np.testing.assert_array_equal(default.jnt_range[:, 0], np.asarray(params.q_min))
+    np.testing.assert_array_equal(default.jnt_range[:, 1], np.asarray(params.q_max))
+    for model in (free, default):
+        assert model.nq == model.nv == model.nu == 7
+        assert not model.actuator_ctrllimited.any()
+        assert (model.actuator_trntype == mujoco.mjtTrn.mjTRN_JOINT).all()
+        np.testing.assert_array_equal(model.actuator_trnid[:, 0], np.arange(7))  # m_i -> j_i
+        np.testing.assert_array_equal(model.actuator_gear[:, 0], np.ones(7))
+        assert (model.actuator_gaintype == mujoco.mjtGain.mjGAIN_FIXED).all()
+        assert (model.actuator_biastype == mujoco.mjtBias.mjBIAS_NONE).all()
+        names = [model.body(i).name for i in range(model.nbody)]
+        assert names == ["world", "base"] + [f"link{i}" for i in range(1, 8)]
+        for site in ("p6", "flange", "tool_tip", "trocar"):
+            assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site) >= 0
+
+
+def test_motor_ctrl_acts_as_joint_torque(params, rng):
+    """ctrl = tau through the 7 motors gives the same qacc as applying tau directly."""
+    model = load_model(constraint_free=True)
+    data = mujoco.MjData(model)
+    q, qd, _ = random_states(rng, params, 1)
+    tau = jnp.asarray(rng.uniform(-30, 30, 7))
+    data.qpos[:], data.qvel[:], data.ctrl[:] = q[0], qd[0], np.asarray(tau)
+    mujoco.mj_forward(model, data)
+    np.testing.assert_allclose(data.qfrc_actuator, tau, atol=1e-15)
+    qdd = rcm_jax.forward_dynamics(params, q[0], qd[0], tau)
+    np.testing.assert_allclose(data.qacc, qdd, rtol=0, atol=1e-8 * np.abs(qdd).max())
