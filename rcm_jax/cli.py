@@ -68,8 +68,12 @@ def main(argv=None) -> int:
 
     p = sub.add_parser("reproduce", help="thesis chapters 5-6 in closed loop -> results/thesis")
     p.add_argument("--out", default="results/thesis")
-    p.add_argument("--backend", choices=("model", "mjx"), default="model",
-                   help="physics: rcm_jax's own dynamics (CPU default) or MuJoCo MJX")
+    p.add_argument(
+        "--backend",
+        choices=("model", "mjx"),
+        default="model",
+        help="physics: rcm_jax's own dynamics (CPU default) or MuJoCo MJX",
+    )
     p.add_argument("--quick", action="store_true", help="10x shorter runs (smoke test)")
     p.set_defaults(func=_cmd_reproduce)
 

@@ -49,13 +49,25 @@ class KinematicLog(NamedTuple):
     h_range: jax.Array  # (S,) joint-range cost of eq. 3.19
 
 
-def rk4_step(f, x, t, dt):
-    """One classical Runge-Kutta step of `xdot = f(x, t)`."""
+def kahan_add(x, c, dx):
+    """Compensated sum `x + dx` with running compensation c: returns (x_new, c_new).
+
+    In float32 a joint near 2 rad has a spacing of 2.4e-7 rad, so the small increments of a
+    converging law (gain 0.5 /s, dt 1 ms) are rounded away and the RCM error stalls near 1e-4 m;
+    carrying the lost low-order part keeps the integration exact to float32 round-off.
+    """
+    y = dx - c
+    t = x + y
+    return t, (t - x) - y
+
+
+def rk4_increment(f, x, t, dt):
+    """The increment of one classical Runge-Kutta step of `xdot = f(x, t)` (add it to x)."""
     k1 = f(x, t)
     k2 = f(x + 0.5 * dt * k1, t + 0.5 * dt)
     k3 = f(x + 0.5 * dt * k2, t + 0.5 * dt)
     k4 = f(x + dt * k3, t + dt)
-    return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
 def simulate_kinematic(
@@ -87,15 +99,15 @@ def simulate_kinematic(
         return xdot
 
     def step(carry, _):
-        x, t = carry
-        x = rk4_step(field, x, t, dt)
+        x, c, t = carry
+        x, c = kahan_add(x, c, rk4_increment(field, x, t, dt))
         if bound_lambda:
             x = x.at[7].set(jnp.clip(x[7], 0.0, 1.0))
-        return (x, t + dt), None
+        return (x, c, t + dt), None
 
     def sample(carry, _):
         carry, _ = jax.lax.scan(step, carry, None, length=log_every)
-        x, t = carry
+        x, _, t = carry
         target = schedule.target(t)
         _, info = rcm_control(params, gains, x[:7], x[7], target, options)
         row = KinematicLog(
@@ -111,7 +123,8 @@ def simulate_kinematic(
         )
         return carry, row
 
-    _, log = jax.lax.scan(sample, (x0, jnp.zeros((), q0.dtype)), None, length=n_steps // log_every)
+    zero = jnp.zeros((), q0.dtype)
+    _, log = jax.lax.scan(sample, (x0, jnp.zeros_like(x0), zero), None, length=n_steps // log_every)
     return log
 
 

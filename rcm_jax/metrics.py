@@ -24,7 +24,7 @@ class Metrics(NamedTuple):
     estimation_rms_rel: jax.Array  # () estimation_rms / force scale
     estimation_rms_axis_rel: jax.Array  # (3,) per world axis, relative to the force scale
     estimation_lag: jax.Array  # () s, shift of f_ext that best matches f_hat
-    force_scale: jax.Array  # () N, the profile's amplitude (or the contact force RMS)
+    force_scale: jax.Array  # () N, the profile's amplitude (or the contact force RMS; 0: none)
     contact_force_rms: jax.Array  # () N, |f_ext| RMS after settle_time
     contact_force_peak: jax.Array  # () N
     joint_limit_margin: jax.Array  # () rad, smallest distance to a joint limit over the run
@@ -53,7 +53,8 @@ def trajectory_metrics(traj: Trajectory, sc: Scenario, q_min, q_max) -> Metrics:
     f_norm = jnp.linalg.norm(traj.f_ext, axis=-1)
     contact_rms = jnp.sqrt(_masked_mean(f_norm**2, settled))
     scale = jnp.where(sc.force.amplitude > 0, sc.force.amplitude, contact_rms)
-    scale = jnp.maximum(scale, 1e-9)
+    # no external force at all: relative errors are undefined (NaN), absolute ones still hold
+    inv_scale = jnp.where(scale > 0, 1.0 / jnp.where(scale > 0, scale, 1.0), jnp.nan)
     # lag: the shift k (samples) minimising |f_hat[i] - f_ext[i - k]|^2 over the window
     dt_log = sc.dt * sc.log_every
     n_lag = max(1, int(MAX_LAG_S / dt_log))
@@ -71,8 +72,8 @@ def trajectory_metrics(traj: Trajectory, sc: Scenario, q_min, q_max) -> Metrics:
         rcm_error_max=rcm_max,
         rcm_error_rms=rcm_rms,
         estimation_rms=est,
-        estimation_rms_rel=est / scale,
-        estimation_rms_axis_rel=est_axis / scale,
+        estimation_rms_rel=est * inv_scale,
+        estimation_rms_axis_rel=est_axis * inv_scale,
         estimation_lag=lag,
         force_scale=scale,
         contact_force_rms=contact_rms,

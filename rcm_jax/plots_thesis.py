@@ -62,8 +62,7 @@ def force_xy(path, tr):
 def profiles_grid(path, trb, labels):
     n = len(labels)
     fig, axes = plt.subplots(n // 2, 2, figsize=(10, 2.2 * (n // 2)), sharex=True)
-    for i, (ax, lab) in enumerate(zip(axes.ravel(), labels,
-                                      strict=True)):
+    for i, (ax, lab) in enumerate(zip(axes.ravel(), labels, strict=True)):
         k = 0 if lab.endswith("x") else 1
         ax.plot(trb.t[i], trb.f_ext[i][:, k], "k", lw=1.2, label="true")
         ax.plot(trb.t[i], trb.f_hat[i][:, k], "C0", lw=0.9, label="estimated")
@@ -76,21 +75,28 @@ def profiles_grid(path, trb, labels):
     return _save(fig, Path(path))
 
 
-def contact(path, runs: dict):
-    fig, axes = plt.subplots(3, 1, figsize=(7, 7.5), sharex=True)
-    for mode, tr in runs.items():
-        axes[0].plot(tr.t, np.linalg.norm(tr.f_ext, axis=1), lw=1.0, label=f"reaction {mode}")
-        axes[1].plot(tr.t, tr.trocar_ref[:, 0], lw=1.0, label=f"reference x, {mode}")
-    tr = next(iter(runs.values()))
-    axes[1].plot(tr.t, tr.trocar_true[:, 0], "k--", lw=0.9, label="incision x (true)")
-    for mode, tr in runs.items():
-        axes[2].plot(tr.t, tr.f_hat[:, 0], lw=0.9, label=f"estimated f_x, {mode}")
-    axes[2].plot(tr.t, runs["off"].f_ext[:, 0], "k", lw=0.6, alpha=0.6, label="true f_x, off")
-    axes[0].set_ylabel("|contact force| [N]")
-    axes[1].set_ylabel("x [m]")
-    axes[2].set_ylabel("f_x [N]")
-    axes[2].set_xlabel("t [s]")
-    for ax in axes:
-        ax.legend(fontsize=7)
-    axes[0].set_title("Trocar contact with breathing, without and with reaction (figs. 6.19-6.20)")
+def contact(path, runs: dict, gains):
+    """runs: {(mode, K_rcm): trajectory}; one column per gain set."""
+    fig, axes = plt.subplots(
+        3, len(gains), figsize=(5 * len(gains), 7.5), sharex=True, squeeze=False
+    )
+    modes = sorted({m for m, _ in runs}, key=["off", "threshold", "admittance"].index)
+    for c, k in enumerate(gains):
+        ax0, ax1, ax2 = axes[:, c]
+        for mode in modes:
+            tr = runs[(mode, k)]
+            ax0.plot(tr.t, np.linalg.norm(tr.f_ext, axis=1), lw=1.0, label=f"reaction {mode}")
+            ax1.plot(tr.t, tr.trocar_ref[:, 0], lw=1.0, label=f"reference x, {mode}")
+            ax2.plot(tr.t, tr.f_hat[:, 0], lw=0.9, label=f"estimated, {mode}")
+        tr = runs[(modes[0], k)]
+        ax1.plot(tr.t, tr.trocar_true[:, 0], "k--", lw=0.9, label="incision x (true)")
+        ax2.plot(tr.t, tr.f_ext[:, 0], "k", lw=0.6, alpha=0.7, label=f"true, {modes[0]}")
+        ax0.set_title(f"K_RCM = K_t = {k:g} /s", fontsize=10)
+        ax0.set_ylabel("|contact force| [N]")
+        ax1.set_ylabel("trocar reference x [m]")
+        ax2.set_ylabel("f_x world [N]")
+        ax2.set_xlabel("t [s]")
+        for ax in (ax0, ax1, ax2):
+            ax.legend(fontsize=6)
+    fig.suptitle("Trocar contact with breathing, without and with reaction (figs. 6.19-6.20)")
     return _save(fig, Path(path))

@@ -112,7 +112,9 @@ def square(amplitude, hz, axis="x", t_on=0.0, dtype=None) -> ForceProfile:
     p = no_force(dtype)
     u = _direction(axis).astype(p.constant.dtype)
     return dataclasses.replace(
-        p, square_amp=amplitude * u, square_hz=jnp.asarray(hz, p.t_on.dtype),
+        p,
+        square_amp=amplitude * u,
+        square_hz=jnp.asarray(hz, p.t_on.dtype),
         t_on=jnp.asarray(t_on, p.t_on.dtype),
     )
 
@@ -122,7 +124,9 @@ def sine(amplitude, hz, axis="x", t_on=0.0, dtype=None) -> ForceProfile:
     p = no_force(dtype)
     u = _direction(axis).astype(p.constant.dtype)
     return dataclasses.replace(
-        p, sine_amp=amplitude * u, sine_hz=jnp.asarray(hz, p.t_on.dtype),
+        p,
+        sine_amp=amplitude * u,
+        sine_hz=jnp.asarray(hz, p.t_on.dtype),
         t_on=jnp.asarray(t_on, p.t_on.dtype),
     )
 
@@ -141,7 +145,9 @@ def ramp(rate, duration, axis="x", t_on=0.0, dtype=None) -> ForceProfile:
     p = no_force(dtype)
     u = _direction(axis).astype(p.constant.dtype)
     return dataclasses.replace(
-        p, ramp_rate=rate * u, ramp_duration=jnp.asarray(duration, p.t_on.dtype),
+        p,
+        ramp_rate=rate * u,
+        ramp_duration=jnp.asarray(duration, p.t_on.dtype),
         t_on=jnp.asarray(t_on, p.t_on.dtype),
     )
 

@@ -22,7 +22,8 @@ from rcm_jax.scenario import make_scenario
 from rcm_jax.sim import simulate, simulate_batch, stack
 
 A = profiles.DEFAULT_AMPLITUDES
-K_REACT = 0.05  # m/(N*s), admittance gain of the reaction experiment
+K_REACT = 0.02  # m/(N*s), admittance gain of the reaction experiment
+CONTACT_GAINS = (0.5, 5.0)  # K_RCM = K_t of the trocar-contact runs, 1/s
 
 
 def converged_pose(params) -> list[float]:
@@ -32,6 +33,11 @@ def converged_pose(params) -> list[float]:
     n = int(round(30.0 / ks.dt))
     lg = simulate_kinematic(params, ks.gains, ks.q0, ks.lam0, ks.schedule, ks.dt, n, n)
     return np.asarray(lg.q[-1], np.float64).tolist()
+
+
+def _member(tree, i: int):
+    """Member i of a batched pytree."""
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
 
 
 def _np(tree):
@@ -74,17 +80,25 @@ def run_reproduce(out_dir="results/thesis", backend: str = "model", quick: bool 
     # ---- 5.1-5.4: RCM convergence from q0 = 0 and insertion, closed loop -----------------
     tt = time.perf_counter()
     approach, phase = 30.0 * scale, 20.0 * scale
-    sc = make_scenario({
-        "task": {"lambda_schedule": [0.5, 1.0, 0.8, 0.5],
-                 "lambda_schedule_times": [0.0, approach, approach + phase, approach + 2 * phase]},
-        "timing": {"duration": approach + 3 * phase, "log_every": 20, "settle_time": approach},
-        "sim": {"backend": backend},
-    })
+    sc = make_scenario(
+        {
+            "task": {
+                "lambda_schedule": [0.5, 1.0, 0.8, 0.5],
+                "lambda_schedule_times": [0.0, approach, approach + phase, approach + 2 * phase],
+            },
+            "timing": {"duration": approach + 3 * phase, "log_every": 20, "settle_time": approach},
+            "sim": {"backend": backend},
+        }
+    )
     bar("5.1-5.4 approach + insertion")
     tr = _np(simulate(sc, progress=True))
     plots_thesis.insertion(out / "fig5_1-5_4_rcm_insertion.png", tr, np.asarray(sc.schedule_times))
-    rows.append(_metric_row("5.1-5.4 approach from q0=0 and insertion (no force)",
-                            trajectory_metrics(tr, sc, q_min, q_max)))
+    rows.append(
+        _metric_row(
+            "5.1-5.4 approach from q0=0 and insertion (no force)",
+            trajectory_metrics(tr, sc, q_min, q_max),
+        )
+    )
     timings["5.1-5.4"] = time.perf_counter() - tt
 
     q_conv = converged_pose(params)
@@ -98,18 +112,32 @@ def run_reproduce(out_dir="results/thesis", backend: str = "model", quick: bool 
 
     # ---- 6.1-6.10: breathing + heartbeat force in x and y --------------------------------
     tt = time.perf_counter()
-    sc = make_scenario(with_({
-        "force": {"kind": "breathing_heartbeat", "amplitude": A["breathing_N"],
-                  "frequency": A["breathing_Hz"], "amplitude2": A["heartbeat_N"],
-                  "frequency2": A["heartbeat_Hz"], "direction": [0.6, 0.8, 0.0], "t_on": 1.0 * scale},
-        "timing": {"duration": 20.0 * scale, "log_every": 5, "settle_time": 1.0 * scale},
-    }))
+    sc = make_scenario(
+        with_(
+            {
+                "force": {
+                    "kind": "breathing_heartbeat",
+                    "amplitude": A["breathing_N"],
+                    "frequency": A["breathing_Hz"],
+                    "amplitude2": A["heartbeat_N"],
+                    "frequency2": A["heartbeat_Hz"],
+                    "direction": [0.6, 0.8, 0.0],
+                    "t_on": 1.0 * scale,
+                },
+                "timing": {"duration": 20.0 * scale, "log_every": 5, "settle_time": 1.0 * scale},
+            }
+        )
+    )
     bar("6.1-6.10 breathing + heartbeat")
     tr = _np(simulate(sc, progress=True))
     plots_thesis.residuals(out / "fig6_1-6_7_residual_per_joint.png", tr)
     plots_thesis.force_xy(out / "fig6_8-6_10_force_xy_error.png", tr)
-    rows.append(_metric_row("6.1-6.10 breathing 2 N @0.25 Hz + heartbeat 0.5 N @1.2 Hz",
-                            trajectory_metrics(tr, sc, q_min, q_max)))
+    rows.append(
+        _metric_row(
+            "6.1-6.10 breathing 2 N @0.25 Hz + heartbeat 0.5 N @1.2 Hz",
+            trajectory_metrics(tr, sc, q_min, q_max),
+        )
+    )
     timings["6.1-6.10"] = time.perf_counter() - tt
 
     # ---- 6.11-6.18: constant, square, sine, high-frequency sine; x and y; one batch ------
@@ -123,10 +151,20 @@ def run_reproduce(out_dir="results/thesis", backend: str = "model", quick: bool 
     members, labels = [], []
     for name, force in kinds:
         for axis, u in (("x", [1.0, 0.0, 0.0]), ("y", [0.0, 1.0, 0.0])):
-            members.append(make_scenario(with_({
-                "force": dict(force, direction=u, t_on=1.0 * scale),
-                "timing": {"duration": 10.0 * scale, "log_every": 5, "settle_time": 1.0 * scale},
-            })))
+            members.append(
+                make_scenario(
+                    with_(
+                        {
+                            "force": dict(force, direction=u, t_on=1.0 * scale),
+                            "timing": {
+                                "duration": 10.0 * scale,
+                                "log_every": 5,
+                                "settle_time": 1.0 * scale,
+                            },
+                        }
+                    )
+                )
+            )
             labels.append(f"{name} {axis}")
     # unify the ForceProfile structure: every member already shares it (all fields present)
     batch = stack(members)
@@ -135,33 +173,53 @@ def run_reproduce(out_dir="results/thesis", backend: str = "model", quick: bool 
     plots_thesis.profiles_grid(out / "fig6_11-6_18_profiles.png", trb, labels)
     mb = batch_metrics(trb, batch, q_min, q_max)
     for i, lab in enumerate(labels):
-        rows.append(_metric_row(f"6.11-6.18 {lab}", jax.tree_util.tree_map(lambda x: x[i], mb)))
+        rows.append(_metric_row(f"6.11-6.18 {lab}", _member(mb, i)))
     timings["6.11-6.18"] = time.perf_counter() - tt
 
     # ---- 6.19-6.20: trocar contact with breathing motion, reaction off / on --------------
+    # Each reaction mode is one batch of two gain sets: the thesis's K_RCM = K_t = 0.5 /s (RCM
+    # bandwidth 0.08 Hz, slower than breathing) and a faster K_RCM = K_t = 5 /s.
     tt = time.perf_counter()
-    contact = {"stiffness": A["contact_stiffness_N_per_m"],
-               "damping": A["contact_damping_Ns_per_m"],
-               "motion_amp": [A["incision_motion_m"], A["incision_motion_m"], 0.0],
-               "motion_hz": A["breathing_Hz"]}
+    contact = {
+        "stiffness": A["contact_stiffness_N_per_m"],
+        "damping": A["contact_damping_Ns_per_m"],
+        "motion_amp": [A["incision_motion_m"], A["incision_motion_m"], 0.0],
+        "motion_hz": A["breathing_Hz"],
+    }
     contact_runs = {}
-    for mode, extra in (
-        ("off", {}),
-        ("threshold", {}),
-        ("admittance", {"K_react": K_REACT}),
-    ):
-        sc = make_scenario(with_({
-            "contact": contact,
-            "reaction": dict(mode=mode, **extra),
-            "force": {"t_on": 0.0},
-            "timing": {"duration": 20.0 * scale, "log_every": 5, "settle_time": 2.0 * scale},
-        }))
+    for mode in ("off", "threshold", "admittance"):
+        members = [
+            make_scenario(
+                with_(
+                    {
+                        "contact": contact,
+                        "control": {"K_rcm": [k] * 3, "K_t": [k] * 3},
+                        "reaction": {"mode": mode, "K_react": K_REACT},
+                        "force": {"t_on": 0.0},
+                        "timing": {
+                            "duration": 20.0 * scale,
+                            "log_every": 5,
+                            "settle_time": 4.0 * scale,
+                        },
+                    }
+                )
+            )
+            for k in CONTACT_GAINS
+        ]
+        batch = stack(members)
         bar(f"6.19-6.20 trocar contact, reaction {mode}")
-        tr = _np(simulate(sc, progress=True))
-        contact_runs[mode] = tr
-        rows.append(_metric_row(f"6.19-6.20 trocar contact, reaction {mode}",
-                                trajectory_metrics(tr, sc, q_min, q_max)))
-    plots_thesis.contact(out / "fig6_19-6_20_trocar_contact.png", contact_runs)
+        trb = _np(simulate_batch(batch, progress=True))
+        mb = batch_metrics(trb, batch, q_min, q_max)
+        for i, k in enumerate(CONTACT_GAINS):
+            tr_i = jax.tree_util.tree_map(lambda x, i=i: x[i], trb)
+            contact_runs[(mode, k)] = tr_i
+            rows.append(
+                _metric_row(
+                    f"6.19-6.20 trocar contact, K_RCM = {k:g}, reaction {mode}",
+                    jax.tree_util.tree_map(lambda x, i=i: x[i], mb),
+                )
+            )
+    plots_thesis.contact(out / "fig6_19-6_20_trocar_contact.png", contact_runs, CONTACT_GAINS)
     timings["6.19-6.20"] = time.perf_counter() - tt
     progress.set_reporter(None)
 
@@ -186,9 +244,12 @@ def _write(out: Path, rows, timings, wall, backend, quick):
         w.writeheader()
         w.writerows(rows)
     by = {r["experiment"]: r for r in rows}
-    off = next(r for k, r in by.items() if k.endswith("reaction off"))
-    thr = next(r for k, r in by.items() if k.endswith("reaction threshold"))
-    adm = next(r for k, r in by.items() if k.endswith("reaction admittance"))
+
+    def contact_rms(k, mode):
+        return by[f"6.19-6.20 trocar contact, K_RCM = {k:g}, reaction {mode}"][
+            "contact_force_rms_N"
+        ]
+
     const = [r for k, r in by.items() if "constant" in k]
     lines = [
         "# Thesis experiments in closed loop (chapters 5-6)",
@@ -211,8 +272,10 @@ def _write(out: Path, rows, timings, wall, backend, quick):
         "|" + "---|" * len(keys),
     ]
     lines += ["| " + " | ".join(_fmt(r[k]) for k in keys) + " |" for r in rows]
-    drop_thr = 100 * (1 - thr["contact_force_rms_N"] / off["contact_force_rms_N"])
-    drop_adm = 100 * (1 - adm["contact_force_rms_N"] / off["contact_force_rms_N"])
+
+    def drop(k, mode):
+        return 100 * (1 - contact_rms(k, mode) / contact_rms(k, "off"))
+
     lines += [
         "",
         "## Comparison with the thesis",
@@ -225,12 +288,22 @@ def _write(out: Path, rows, timings, wall, backend, quick):
         + " (x, y) after the observer settles (5/K_0 = 0.5 s), and the error of the periodic "
         "profiles is dominated by the observer's first-order lag (K_0/(s + K_0), 1/K_0 = 0.1 s): "
         "the lag column shows it, and the faster heartbeat (1.2 Hz) suffers most. The square "
-        "wave's error comes from its jumps, which a first-order filter cannot follow. "
-        f"With the trocar contact, reaction lowers the contact-force RMS from "
-        f"{off['contact_force_rms_N']:.2f} N to {thr['contact_force_rms_N']:.2f} N "
-        f"(thesis threshold-step, {drop_thr:.0f}% lower) and to "
-        f"{adm['contact_force_rms_N']:.2f} N (admittance K_react = {K_REACT} m/(N*s), "
-        f"{drop_adm:.0f}% lower), at the price of moving the RCM away from the nominal trocar.",
+        "wave's error comes from its jumps, which a first-order filter cannot follow.",
+        "",
+        "Reaction (figs. 6.19-6.20), which the thesis shows working: with the thesis's gains "
+        f"(K_RCM = K_t = 0.5 /s) it does not. The contact-force RMS goes from "
+        f"{contact_rms(0.5, 'off'):.2f} N without reaction to "
+        f"{contact_rms(0.5, 'threshold'):.2f} N "
+        f"with the threshold-step ({-drop(0.5, 'threshold'):+.0f}%) and "
+        f"{contact_rms(0.5, 'admittance'):.2f} N with the admittance "
+        f"({-drop(0.5, 'admittance'):+.0f}%): the RCM loop's bandwidth, K_RCM/(2 pi) = 0.08 Hz, "
+        "is below the breathing frequency (0.25 Hz), so the moving reference arrives late and "
+        "pushes into the tissue. With K_RCM = K_t = 5 /s the same reactions lower it from "
+        f"{contact_rms(5.0, 'off'):.2f} N to {contact_rms(5.0, 'threshold'):.2f} N "
+        f"(threshold-step, {drop(5.0, 'threshold'):.0f}% lower) and "
+        f"{contact_rms(5.0, 'admittance'):.2f} N (admittance K_react = {K_REACT} m/(N*s), "
+        f"{drop(5.0, 'admittance'):.0f}% lower). The threshold-step moves 1 mm per "
+        "reaction period (50 ms, V-REP's default step: the thesis does not state its rate; at "
+        "1 kHz, 1 mm per control step runs away).",
     ]
     (out / "metrics.md").write_text("\n".join(lines) + "\n")
-

@@ -128,9 +128,19 @@ _SCHEMA: dict[str, dict[str, tuple]] = {
     },
     "force": {
         "kind": (
-            "str", (), "none",
-            ("none", "constant", "square", "sine", "breathing", "heartbeat",
-             "breathing_heartbeat", "ramp"),
+            "str",
+            (),
+            "none",
+            (
+                "none",
+                "constant",
+                "square",
+                "sine",
+                "breathing",
+                "heartbeat",
+                "breathing_heartbeat",
+                "ramp",
+            ),
         ),
         "amplitude": ("float", (), 2.0, "nonneg"),
         "frequency": ("float", (), 0.25, "nonneg"),
@@ -182,9 +192,8 @@ def _check_value(where: str, value: Any, kind: str, shape, check):
         if not isinstance(value, bool):
             raise ValueError(f"{where}: expected true or false, got {value!r}")
         return value
-    if kind == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{where}: expected an integer, got {value!r}")
+    if kind == "int" and (isinstance(value, bool) or not isinstance(value, int)):
+        raise ValueError(f"{where}: expected an integer, got {value!r}")
     flat = value if isinstance(value, list) else [value]
     for v in flat:
         if isinstance(v, bool) or not isinstance(v, int | float):
@@ -234,7 +243,9 @@ def validate(doc: dict, source: str = "scenario") -> dict:
         given = doc.get(section, {})
         for key, (kind, shape, default, check) in keys.items():
             value = given.get(key, default)
-            out[section][key] = _check_value(f"{source}: {section}.{key}", value, kind, shape, check)
+            out[section][key] = _check_value(
+                f"{source}: {section}.{key}", value, kind, shape, check
+            )
     _cross_checks(out, source)
     return out
 
@@ -302,19 +313,27 @@ def scenario_from_config(cfg: dict, dtype=None) -> Scenario:
     elif kind in ("sine", "breathing", "heartbeat"):
         force = profiles.sine(amp, hz, u, t_on, dtype)
     elif kind == "breathing_heartbeat":
-        force = profiles.breathing_heartbeat(amp, hz, fc["amplitude2"], fc["frequency2"], u,
-                                             t_on, dtype)
+        force = profiles.breathing_heartbeat(
+            amp, hz, fc["amplitude2"], fc["frequency2"], u, t_on, dtype
+        )
     else:  # ramp: amplitude reached after ramp_duration
         rate = amp / max(fc["ramp_duration"], 1e-9)
         force = profiles.ramp(rate, fc["ramp_duration"], u, t_on, dtype)
     force = jax.tree_util.tree_map(f, force)
     contact = profiles.TrocarContact(
-        stiffness=f(ct["stiffness"]), damping=f(ct["damping"]), p_inc0=f(task["trocar_world"]),
-        motion_amp=f(ct["motion_amp"]), motion_hz=f(ct["motion_hz"]),
+        stiffness=f(ct["stiffness"]),
+        damping=f(ct["damping"]),
+        p_inc0=f(task["trocar_world"]),
+        motion_amp=f(ct["motion_amp"]),
+        motion_hz=f(ct["motion_hz"]),
     )
     gains = RCMGains(
-        K_rcm=f(ctl["K_rcm"]), K_t=f(ctl["K_t"]), K_lambda=f(ctl["K_lambda"]),
-        K_range=f(ctl["K_range"]), damping=f(ctl["damping"]), clamp=f(ctl["clamp"]),
+        K_rcm=f(ctl["K_rcm"]),
+        K_t=f(ctl["K_t"]),
+        K_lambda=f(ctl["K_lambda"]),
+        K_range=f(ctl["K_range"]),
+        damping=f(ctl["damping"]),
+        clamp=f(ctl["clamp"]),
         lambda_margin=f(ctl["lambda_margin"]),
     )
     return Scenario(

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from rcm_jax import profiles
 from rcm_jax import progress as _progress
 from rcm_jax.dynamics import crba, forward_dynamics, rnea
+from rcm_jax.kinematic_sim import kahan_add
 from rcm_jax.kinematics import forward_kinematics, point_jacobian, tool_points
 from rcm_jax.observer import (
     ObserverState,
@@ -51,6 +52,7 @@ class LoopState(NamedTuple):
     qd: jax.Array  # (7,) rad/s
     q_d: jax.Array  # (7,) rad, reference from the RCM law
     lam: jax.Array  # ()
+    x_comp: jax.Array  # (8,) compensation of the compensated sum of [q_d; lam]
     observer: ObserverState
     trocar_ref: jax.Array  # (3,) m world, the reference that reaction moves
     q_meas_prev: jax.Array  # (7,) rad, for velocity by differences
@@ -118,8 +120,15 @@ def _tool_state(params: ArmParams, q, qd, lam):
     R = params.T_world_base[:3, :3]
     t = params.T_world_base[:3, 3]
     return dict(
-        frames=frames, p6_b=p6, p7_b=p7, J6=J6, J7=J7,
-        p6=R @ p6 + t, p7=R @ p7 + t, v6=R @ (J6 @ qd), v7=R @ (J7 @ qd),
+        frames=frames,
+        p6_b=p6,
+        p7_b=p7,
+        J6=J6,
+        J7=J7,
+        p6=R @ p6 + t,
+        p7=R @ p7 + t,
+        v6=R @ (J6 @ qd),
+        v7=R @ (J7 @ qd),
         p_rcm=R @ rcm_point(p6, p7, lam) + t,
     )
 
@@ -127,7 +136,9 @@ def _tool_state(params: ArmParams, q, qd, lam):
 def _external_force(sc: Scenario, true: ArmParams, q, qd, lam, t):
     """World force (3,) N on the tool and its point in DH frame 7 (3,) m (fixed to link 7)."""
     st = _tool_state(true, q, qd, lam)
-    f_contact, p_c, _ = profiles.contact_force(sc.contact, t, st["p6"], st["p7"], st["v6"], st["v7"])
+    f_contact, p_c, _ = profiles.contact_force(
+        sc.contact, t, st["p6"], st["p7"], st["v6"], st["v7"]
+    )
     f_profile = profiles.force_at(sc.force, t)
     # The profile acts at the RCM point, the tissue at the incision point of the tool.
     lam_c = jnp.where(sc.contact.stiffness > 0, _fraction(st, p_c), lam)
@@ -176,8 +187,10 @@ def _physics_mjx(models: Models, sc: Scenario, q, qd, tau, f_world, p_local, dat
         T7 = frames[7]
         p_app = T7[:3, :3] @ p_local + T7[:3, 3]
         com7 = T7[:3, :3] @ true.com[6] + T7[:3, 3]
-        xfrc = jnp.zeros_like(d.xfrc_applied).at[body7].set(
-            jnp.concatenate([f_world, jnp.cross(p_app - com7, f_world)])
+        xfrc = (
+            jnp.zeros_like(d.xfrc_applied)
+            .at[body7]
+            .set(jnp.concatenate([f_world, jnp.cross(p_app - com7, f_world)]))
         )
         d = d.replace(ctrl=tau, qfrc_applied=_unmodelled(sc, d.qvel), xfrc_applied=xfrc)
         return mjx.step(m, d), None
@@ -207,11 +220,18 @@ def init_state(models: Models, sc: Scenario) -> LoopState:
 
         data = mjx.make_data(models.mjx_model).replace(qpos=q0, qvel=zeros)
     return LoopState(
-        q=q0, qd=zeros, q_d=q0, lam=sc.lambda0,
+        q=q0,
+        qd=zeros,
+        q_d=q0,
+        x_comp=jnp.zeros(8, q0.dtype),
+        lam=sc.lambda0,
         observer=observer_init(models.nominal, q0, zeros),
-        trocar_ref=sc.trocar_world, q_meas_prev=q0,
-        key=jax.random.PRNGKey(sc.seed), t=jnp.zeros((), q0.dtype),
-        diverged=jnp.zeros((), bool), mjx_data=data,
+        trocar_ref=sc.trocar_world,
+        q_meas_prev=q0,
+        key=jax.random.PRNGKey(sc.seed),
+        t=jnp.zeros((), q0.dtype),
+        diverged=jnp.zeros((), bool),
+        mjx_data=data,
     )
 
 
@@ -222,18 +242,15 @@ def control_step(models: Models, sc: Scenario, s: LoopState):
     # --- sensing
     key, k_noise = jax.random.split(s.key)
     q_meas = s.q + sc.noise_std * jax.random.normal(k_noise, (7,), s.q.dtype)
-    if sc.velocity == "difference":
-        qd_meas = (q_meas - s.q_meas_prev) / dt
-    else:
-        qd_meas = s.qd
+    qd_meas = (q_meas - s.q_meas_prev) / dt if sc.velocity == "difference" else s.qd
     # --- RCM control law on the reference chain (base frame)
     lambda_d = _lambda_d(sc, t)
     target = RCMTarget(
         _to_base(nominal, s.trocar_ref), lambda_d, sc.gamma_d, _psi_base(nominal, sc.psi_d_world)
     )
     xdot, _ = rcm_control(nominal, sc.gains, s.q_d, s.lam, target, sc.options)
-    q_d = s.q_d + dt * xdot[:7]
-    lam = jnp.clip(s.lam + dt * xdot[7], 0.0, 1.0)
+    x_d, x_comp = kahan_add(jnp.concatenate([s.q_d, s.lam[None]]), s.x_comp, dt * xdot)
+    q_d, lam = x_d[:7], jnp.clip(x_d[7], 0.0, 1.0)
     # --- computed-torque joint controller on the nominal model
     with jax.named_scope("joint_controller"):
         B = crba(nominal, q_meas)
@@ -243,13 +260,8 @@ def control_step(models: Models, sc: Scenario, s: LoopState):
     f_world, p_local = _external_force(sc, models.true, s.q, s.qd, s.lam, t)
     physics = _physics_mjx if sc.backend == "mjx" else _physics_model
     q, qd, data = physics(models, sc, s.q, s.qd, tau, f_world, p_local, s.mjx_data)
-    # --- observer at the new sample and force estimate
-    key, k_noise2 = jax.random.split(key)
-    q_meas_new = q + sc.noise_std * jax.random.normal(k_noise2, (7,), q.dtype)
-    qd_meas_new = (q_meas_new - q_meas) / dt if sc.velocity == "difference" else qd
-    obs = observer_update(
-        nominal, sc.K_0, s.observer, q_meas, qd_meas, tau, dt, B=B
-    )
+    # --- observer on this period's measurement and torque, and force estimate
+    obs = observer_update(nominal, sc.K_0, s.observer, q_meas, qd_meas, tau, dt, B=B)
     st_meas = _tool_state(nominal, q_meas, qd_meas, s.lam)
     J_c = st_meas["J6"] + s.lam * (st_meas["J7"] - st_meas["J6"])  # (3, 7), eq. 3.6 linear part
     f_hat_b = force_from_residual(J_c, obs.r)
@@ -280,11 +292,19 @@ def control_step(models: Models, sc: Scenario, s: LoopState):
     q = jnp.where(diverged, nan, q)
     qd = jnp.where(diverged, nan, qd)
     new = LoopState(
-        q=q, qd=qd, q_d=q_d, lam=lam, observer=obs, trocar_ref=trocar_ref,
-        q_meas_prev=q_meas_new if sc.velocity == "difference" else q_meas,
-        key=key, t=t + dt, diverged=diverged, mjx_data=data,
+        q=q,
+        qd=qd,
+        q_d=q_d,
+        x_comp=x_comp,
+        lam=lam,
+        observer=obs,
+        trocar_ref=trocar_ref,
+        q_meas_prev=q_meas,
+        key=key,
+        t=t + dt,
+        diverged=diverged,
+        mjx_data=data,
     )
-    del qd_meas_new
     # --- log row (state at the start of this period, estimates of this period)
     st_true = _tool_state(models.true, s.q, s.qd, s.lam)
     T7 = st_true["frames"][7]
@@ -293,19 +313,33 @@ def control_step(models: Models, sc: Scenario, s: LoopState):
     p_inc, _ = sc.contact.incision(t)
     trocar_true = jnp.where(sc.contact.stiffness > 0, p_inc, sc.trocar_world)
     row = Trajectory(
-        t=t, q=s.q, qd=s.qd, lam=s.lam, lambda_d=lambda_d, p_rcm=st_true["p_rcm"],
-        trocar_ref=s.trocar_ref, trocar_true=trocar_true, f_ext=f_world, f_hat=f_hat,
-        f_hat_sensor=f_hat_sensor, wrench_hat=wrench, tau_ext=J_app.T @ (R_wb.T @ f_world),
-        residual=obs.r, tau_cmd=tau,
+        t=t,
+        q=s.q,
+        qd=s.qd,
+        lam=s.lam,
+        lambda_d=lambda_d,
+        p_rcm=st_true["p_rcm"],
+        trocar_ref=s.trocar_ref,
+        trocar_true=trocar_true,
+        f_ext=f_world,
+        f_hat=f_hat,
+        f_hat_sensor=f_hat_sensor,
+        wrench_hat=wrench,
+        tau_ext=J_app.T @ (R_wb.T @ f_world),
+        residual=obs.r,
+        tau_cmd=tau,
         e_rcm=jnp.linalg.norm(s.trocar_ref - st_true["p_rcm"]),
         e_task=jnp.linalg.norm(
             _to_base(nominal, s.trocar_ref)
-            + lambda_d * nominal.tool_offset
-            * jnp.stack([
-                jnp.cos(sc.gamma_d) * jnp.cos(target.psi_d),
-                jnp.cos(sc.gamma_d) * jnp.sin(target.psi_d),
-                jnp.sin(sc.gamma_d),
-            ])
+            + lambda_d
+            * nominal.tool_offset
+            * jnp.stack(
+                [
+                    jnp.cos(sc.gamma_d) * jnp.cos(target.psi_d),
+                    jnp.cos(sc.gamma_d) * jnp.sin(target.psi_d),
+                    jnp.sin(sc.gamma_d),
+                ]
+            )
             - st_true["p6_b"]
         ),
         diverged=s.diverged,

@@ -518,3 +518,32 @@ def test_gradient_at_singular_start_is_finite_and_correct(params, rng):
         h = 1e-8
         fd = (float(f(x0 + h * d, g_free)) - float(f(x0 - h * d, g_free))) / (2 * h)
         np.testing.assert_allclose(fd, grad_x @ d, rtol=1e-4, atol=1e-7)
+
+
+_SVD_SQRT_BUG = pytest.mark.xfail(
+    strict=True,
+    reason="rcm_jax bug: pinv_exact's weighted form uses sqrt(weights); with weight_lambda the "
+    "lam weight is exactly 0 for lam <= 0 or lam >= 1 (e.g. after bound_lambda's clip), and "
+    "d sqrt(w)/dw = inf times dw/dlam = 0 gives NaN in d/dlam and d/dlambda_margin at a regular J",
+)
+
+
+@pytest.mark.parametrize("pinv", ["dls", pytest.param("svd", marks=_SVD_SQRT_BUG)])
+@pytest.mark.parametrize("lam", [0.0, 1.0])
+def test_gradient_finite_at_lambda_bounds(params, rng, lam, pinv):
+    """lam exactly on a bound (where bound_lambda's projection puts it) at a regular J: the
+    lam weight is 0 there and the gradient must stay finite."""
+    q = jnp.asarray(well_conditioned_q(rng, params, 1)[0])
+    target = target_near(params, q, 0.5, rng, size=1e-2)
+    gains = rcm_jax.thesis_gains()
+    options = ControlOptions(pinv=pinv)
+
+    def loss(x, gains):
+        xdot, _ = rcm_jax.rcm_control(params, gains, x[:7], x[7], target, options)
+        return jnp.sum(xdot**2)
+
+    x = jnp.concatenate([q, jnp.asarray([lam])])
+    gx, gg = jax.grad(loss, argnums=(0, 1))(x, gains)
+    assert np.isfinite(float(loss(x, gains)))  # the forward pass is fine
+    for leaf in jax.tree.leaves((gx, gg)):
+        assert np.all(np.isfinite(np.asarray(leaf)))
