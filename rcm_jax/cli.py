@@ -1,4 +1,4 @@
-"""Command line: `rcm-jax demo | kinematic | mjcf | consistent`."""
+"""Command line: `rcm-jax demo | reproduce | simulate | kinematic | mjcf | consistent`."""
 
 from __future__ import annotations
 
@@ -26,6 +26,38 @@ def _cmd_kinematic(args) -> int:
     from rcm_jax.experiments import run_kinematic
 
     run_kinematic(args.out, K_range=args.k_range)
+    return 0
+
+
+def _cmd_simulate(args) -> int:
+    import json
+    from pathlib import Path
+
+    import jax
+    import numpy as np
+
+    from rcm_jax import progress
+    from rcm_jax.metrics import trajectory_metrics
+    from rcm_jax.params import lwr4plus
+    from rcm_jax.scenario import load_scenario
+    from rcm_jax.sim import simulate
+
+    sc = load_scenario(args.scenario)
+    if args.backend:
+        sc = sc.replace(backend=args.backend)
+    progress.set_reporter(progress.TextBar(Path(args.scenario).stem))
+    traj = jax.tree_util.tree_map(np.asarray, simulate(sc, progress=True))
+    progress.set_reporter(None)
+    p = lwr4plus()
+    m = trajectory_metrics(traj, sc, p.q_min, p.q_max)
+    metrics = {k: np.asarray(v).tolist() for k, v in m._asdict().items()}
+    out = Path(args.out or Path("results") / "simulate" / Path(args.scenario).stem)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out / "trajectory.npz", **traj._asdict())
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    for k, v in metrics.items():
+        print(f"{k:28s} {v}")
+    print(f"wrote {out}/trajectory.npz and metrics.json")
     return 0
 
 
@@ -81,6 +113,12 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="results/kinematic")
     p.add_argument("--k-range", type=float, default=5.0, help="joint-range null-space gain")
     p.set_defaults(func=_cmd_kinematic)
+
+    p = sub.add_parser("simulate", help="run one scenario TOML in closed loop")
+    p.add_argument("scenario", help="scenario file, e.g. sweeps/scenarios/breathing_contact.toml")
+    p.add_argument("--out", default=None, help="output directory (default results/simulate/NAME)")
+    p.add_argument("--backend", choices=("model", "mjx"), default=None)
+    p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("mjcf", help="fit consistent inertias and write the MJCF model")
     p.add_argument("--out", default="mjcf/lwr4plus.xml")

@@ -18,12 +18,16 @@ class TextBar:
     def __init__(self, label: str = "", width: int = 30, stream=None):
         self.label, self.width = label, width
         self.stream = stream or sys.stderr
-        self.start = time.perf_counter()
+        self.first = None  # (time, fraction) of the first update: compile time stays out of ETA
 
     def __call__(self, fraction: float):
         fraction = float(min(max(fraction, 0.0), 1.0))
-        elapsed = time.perf_counter() - self.start
-        eta = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
+        now = time.perf_counter()
+        if self.first is None:
+            self.first = (now, fraction)
+        t0, f0 = self.first
+        rate = (fraction - f0) / (now - t0) if now > t0 else 0.0
+        eta = (1 - fraction) / rate if rate > 0 else float("nan")
         n = int(round(self.width * fraction))
         bar = "#" * n + "." * (self.width - n)
         end = "\n" if fraction >= 1.0 else ""

@@ -152,7 +152,9 @@ def pinv_exact(J, weights=None) -> jax.Array:
     """Moore-Penrose pseudo-inverse by SVD, (n, m); weighted `W^1/2 (J W^1/2)^+` if weights."""
     if weights is None:
         return jnp.linalg.pinv(J)
-    s = jnp.sqrt(weights)
+    # NaN-safe sqrt: a zero weight (lam at a bound) must not give an infinite derivative
+    positive = weights > 0
+    s = jnp.where(positive, jnp.sqrt(jnp.where(positive, weights, 1.0)), 0.0)
     return s[:, None] * jnp.linalg.pinv(J * s)
 
 

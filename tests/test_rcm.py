@@ -26,6 +26,16 @@ _rcm_point_of = jax.jit(rcm_jax.rcm_point_of)
 _rcm_jacobian_of = jax.jit(rcm_jax.rcm_jacobian_of)
 _control = jax.jit(rcm_jax.rcm_control, static_argnames=("options",))
 
+
+def _control_loss(x, gains, params, target, options=ControlOptions()):
+    """A scalar of the control law's outputs, x = [q; lam] (for gradient tests)."""
+    xdot, info = rcm_jax.rcm_control(params, gains, x[:7], x[7], target, options)
+    return jnp.sum(xdot**2) + jnp.sum(info["e_rcm"] ** 2)
+
+
+_control_loss_j = jax.jit(_control_loss, static_argnames=("options",))
+_control_loss_grad = jax.jit(jax.grad(_control_loss, argnums=(0, 1)), static_argnames=("options",))
+
 HYP = settings(
     max_examples=25,
     deadline=None,
@@ -492,23 +502,22 @@ def test_gradient_at_singular_start_is_finite_and_correct(params, rng):
     finite and equals the directional central difference."""
     target = thesis_target(params)
 
-    def loss(x, gains):
-        xdot, info = rcm_jax.rcm_control(params, gains, x[:7], x[7], target)
-        return jnp.sum(xdot**2) + jnp.sum(info["e_rcm"] ** 2)
-
     x0 = jnp.asarray(np.r_[np.zeros(7), 0.5])
     J = task_jacobian(params, x0[:7], x0[7], True)
     assert np.linalg.svd(np.asarray(J), compute_uv=False)[-1] < 1e-12  # truly singular
     g_thesis = rcm_jax.thesis_gains()
-    gx, gg = jax.jit(jax.grad(loss, argnums=(0, 1)))(x0, g_thesis)
+    gx, gg = _control_loss_grad(x0, g_thesis, params, target)
     for leaf in jax.tree.leaves((gx, gg)):
         assert np.all(np.isfinite(np.asarray(leaf)))
     assert np.abs(np.asarray(gx)).max() > 1e-2  # a real, non-trivial gradient
 
     # FD check without the clamp (the clamp saturates at q0 and makes FD pick sides).
     g_free = dataclasses.replace(g_thesis, clamp=jnp.asarray(jnp.inf))
-    grad_x = np.asarray(jax.jit(jax.grad(loss))(x0, g_free))
-    f = jax.jit(loss)
+    grad_x = np.asarray(_control_loss_grad(x0, g_free, params, target)[0])
+
+    def f(x, gains):
+        return _control_loss_j(x, gains, params, target)
+
     for _ in range(3):
         d = rng.normal(size=8)
         d /= np.linalg.norm(d)
@@ -520,15 +529,7 @@ def test_gradient_at_singular_start_is_finite_and_correct(params, rng):
         np.testing.assert_allclose(fd, grad_x @ d, rtol=1e-4, atol=1e-7)
 
 
-_SVD_SQRT_BUG = pytest.mark.xfail(
-    strict=True,
-    reason="rcm_jax bug: pinv_exact's weighted form uses sqrt(weights); with weight_lambda the "
-    "lam weight is exactly 0 for lam <= 0 or lam >= 1 (e.g. after bound_lambda's clip), and "
-    "d sqrt(w)/dw = inf times dw/dlam = 0 gives NaN in d/dlam and d/dlambda_margin at a regular J",
-)
-
-
-@pytest.mark.parametrize("pinv", ["dls", pytest.param("svd", marks=_SVD_SQRT_BUG)])
+@pytest.mark.parametrize("pinv", ["dls", "svd"])
 @pytest.mark.parametrize("lam", [0.0, 1.0])
 def test_gradient_finite_at_lambda_bounds(params, rng, lam, pinv):
     """lam exactly on a bound (where bound_lambda's projection puts it) at a regular J: the
@@ -538,12 +539,8 @@ def test_gradient_finite_at_lambda_bounds(params, rng, lam, pinv):
     gains = rcm_jax.thesis_gains()
     options = ControlOptions(pinv=pinv)
 
-    def loss(x, gains):
-        xdot, _ = rcm_jax.rcm_control(params, gains, x[:7], x[7], target, options)
-        return jnp.sum(xdot**2)
-
     x = jnp.concatenate([q, jnp.asarray([lam])])
-    gx, gg = jax.grad(loss, argnums=(0, 1))(x, gains)
-    assert np.isfinite(float(loss(x, gains)))  # the forward pass is fine
+    gx, gg = _control_loss_grad(x, gains, params, target, options=options)
+    assert np.isfinite(float(_control_loss_j(x, gains, params, target, options=options)))
     for leaf in jax.tree.leaves((gx, gg)):
         assert np.all(np.isfinite(np.asarray(leaf)))

@@ -13,9 +13,15 @@ README = Path(__file__).resolve().parent.parent / "README.md"
 def test_readme_example_runs():
     blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
     assert blocks, "README has no python example"
+    assert len(blocks) >= 2, "README should show the pure functions and the closed loop"
     namespace: dict = {}
-    exec(compile(blocks[0], "README.md", "exec"), namespace)  # noqa: S102
+    for block in blocks:
+        exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102
     assert namespace["taus"].shape == (1024, 7)
     assert namespace["xdot"].shape == (8,)
     # gradient at the singular start must be finite (DLS)
     assert np.all(np.isfinite(np.asarray(namespace["dgains"].K_rcm)))
+    # closed loop: a faster observer tracks a 0.25 Hz force better (first-order lag ~ w/K_0)
+    err = np.asarray(namespace["m"].estimation_rms_rel)
+    assert namespace["traj"].f_hat.shape == (3, 200, 3)
+    assert err[0] > err[1] > err[2]
