@@ -55,15 +55,30 @@ def trajectory_metrics(traj: Trajectory, sc: Scenario, q_min, q_max) -> Metrics:
     scale = jnp.where(sc.force.amplitude > 0, sc.force.amplitude, contact_rms)
     # no external force at all: relative errors are undefined (NaN), absolute ones still hold
     inv_scale = jnp.where(scale > 0, 1.0 / jnp.where(scale > 0, scale, 1.0), jnp.nan)
-    # lag: the shift k (samples) minimising |f_hat[i] - f_ext[i - k]|^2 over the window
+    # lag: the shift k (samples) minimising |f_hat[i] - f_ext[i - k]|^2 over the window; for a
+    # periodic force only shifts below half the shortest period are unambiguous
     dt_log = sc.dt * sc.log_every
     n_lag = max(1, int(MAX_LAG_S / dt_log))
     idx = jnp.arange(t.shape[0])
+    hz = jnp.stack([sc.force.square_hz, sc.force.sine_hz, sc.force.sine2_hz, sc.contact.motion_hz])
+    active = jnp.stack(
+        [
+            jnp.any(sc.force.square_amp != 0),
+            jnp.any(sc.force.sine_amp != 0),
+            jnp.any(sc.force.sine2_amp != 0),
+            sc.contact.stiffness > 0,
+        ]
+    )
+    f_max = jnp.max(jnp.where(active, hz, 0.0))
+    max_lag = jnp.where(
+        f_max > 0, jnp.minimum(MAX_LAG_S, 0.5 / jnp.maximum(f_max, 1e-9)), MAX_LAG_S
+    )
 
     def misfit(k):
         shifted = traj.f_ext[jnp.clip(idx - k, 0, None)]
         ok = estimating & (idx - k >= 0)
-        return jnp.sum(_masked_mean((traj.f_hat - shifted) ** 2, ok))
+        value = jnp.sum(_masked_mean((traj.f_hat - shifted) ** 2, ok))
+        return jnp.where(k * dt_log < max_lag, value, jnp.inf)
 
     lag = jnp.argmin(jax.vmap(misfit)(jnp.arange(n_lag))) * dt_log
     margin = jnp.min(jnp.minimum(traj.q - q_min, q_max - traj.q))

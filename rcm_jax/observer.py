@@ -59,13 +59,22 @@ def observer_update(
         return ObserverState(p_hat, r)
 
 
+FORCE_DAMPING_EPS = 8.0  # Tikhonov damping of the force estimate, in machine epsilons
+
+
 def force_from_residual(J_c, r) -> jax.Array:
     """f_hat = pinv(J_c^T) r (eq. 4.7): J_c (m, 7) contact Jacobian, r (7,) -> (m,).
 
     m = 3 for a point force (linear RCM Jacobian) or 6 for a wrench (geometric Jacobian of the RCM
-    point: force and moment about it). Least squares through the normal equations of J_c J_c^T.
+    point: force and moment about it). Least squares through the normal equations, damped by
+    `8 eps trace(J J^T) / m` (eps of the dtype): at a singular pose (q0 = 0, where J_c has rank
+    1) the unobservable force directions come out as 0 instead of NaN; elsewhere the relative
+    bias is about 8 eps / sigma_min^2 (1e-5 in float32, 2e-14 in x64 at the working poses).
     """
-    return jnp.linalg.solve(J_c @ J_c.T, J_c @ r)
+    A = J_c @ J_c.T
+    m = A.shape[0]
+    mu2 = FORCE_DAMPING_EPS * jnp.finfo(A.dtype).eps * jnp.trace(A) / m
+    return jnp.linalg.solve(A + mu2 * jnp.eye(m, dtype=A.dtype), J_c @ r)
 
 
 def force_in_sensor_frame(R_base_7, f_base, p_rcm_base, p_flange_base):

@@ -3,8 +3,7 @@
 Every rollout here runs in float32 (JAX's default; each test is marked `float32`) so that each
 static configuration compiles once. Static configurations used, each compiled once:
   main batch   model, 5 s, log_every 10, reaction off, velocity true   (23 members)
-  noise batch  same, velocity 'difference'                             (3 members)
-  react batch  same, reaction 'admittance'                             (4 members)
+  sense/react  same, velocity 'difference', reaction 'admittance'     (8 members)
   solo 5 s     `simulate` of two main-batch members
   short        0.3 s with backend 'model' and 'mjx' (backend agreement)
 The start pose Q_CONV has the RCM at the trocar already (lambda = 0.5, gamma = 60 deg), so the
@@ -38,6 +37,7 @@ I_WIN = 100  # first logged sample of the fit windows: t = 1.0 s, 5/K0 after t_o
 SINE_HZ = (0.25, 0.5, 1.0, 2.0, 4.0)  # whole periods in the 4 s window [1, 5)
 SINE_K0 = (10.0, 30.0)
 K_REACT = 0.005  # m/(N*s)
+NOISE_STD = (0.0, 1e-5, 1e-4)  # rad
 
 
 def _scenario(**sections):
@@ -67,14 +67,17 @@ def _main_members():
     m = {
         "none": _scenario(),
         "constant": _scenario(**_force("constant", amplitude=3.0)),
-        "mass_1.1": _scenario(**_force("constant", amplitude=3.0),
-                              mismatch={"mass_scale": [1.1] * 7}),
-        "mass_1.3": _scenario(**_force("constant", amplitude=3.0),
-                              mismatch={"mass_scale": [1.3] * 7}),
+        "mass_1.1": _scenario(
+            **_force("constant", amplitude=3.0), mismatch={"mass_scale": [1.1] * 7}
+        ),
+        "mass_1.3": _scenario(
+            **_force("constant", amplitude=3.0), mismatch={"mass_scale": [1.3] * 7}
+        ),
         "square": _scenario(**_force("square", amplitude=2.0, frequency=0.5)),
         "heartbeat": _scenario(**_force("heartbeat", amplitude=0.5, frequency=1.2)),
-        "breathing_heartbeat": _scenario(**_force("breathing_heartbeat", amplitude=2.0,
-                                                  frequency=0.25)),
+        "breathing_heartbeat": _scenario(
+            **_force("breathing_heartbeat", amplitude=2.0, frequency=0.25)
+        ),
         "ramp": _scenario(**_force("ramp", amplitude=3.0, ramp_duration=2.0)),
         # K_P dt^2 = 1e3 >> 4: the discrete joint loop is violently unstable
         "diverging": _scenario(**_force("constant", amplitude=3.0), torque={"K_P": [1e9] * 7}),
@@ -126,24 +129,40 @@ def main():
         return Batch(_main_members())
 
 
-@pytest.fixture(scope="module")
-def noise():
-    with jax.enable_x64(False):
-        return Batch({
-            f"noise_{n:g}": _scenario(**_force("constant", amplitude=3.0),
-                                      sensing={"noise_std": n, "velocity": "difference",
-                                               "seed": 3})
-            for n in (0.0, 1e-5, 1e-4)
-        })
+def _sense_react_members():
+    """Encoder noise with velocity by differences, and the admittance reaction: one batch.
+
+    Static configuration: velocity 'difference', reaction 'admittance'. The noise members have
+    K_react = 0 (the reference never moves: reaction off in effect); the contact members have no
+    encoder noise, where differences of semi-implicit Euler positions are the exact velocity.
+    """
+    m = {
+        f"noise_{n:g}": _scenario(
+            **_force("constant", amplitude=3.0),
+            sensing={"noise_std": n, "velocity": "difference", "seed": 3},
+            reaction={"mode": "admittance", "K_react": 0.0},
+        )
+        for n in NOISE_STD
+    }
+    for name, contact in CONTACT.items():
+        m[name] = _scenario(
+            **contact,
+            sensing={"velocity": "difference"},
+            reaction={"mode": "admittance", "K_react": K_REACT},
+        )
+    # the thesis start q0 = 0 (singular), approach with the reaction on
+    m["singular_start"] = _scenario(
+        task={"q0": [0.0] * 7},
+        sensing={"velocity": "difference"},
+        reaction={"mode": "admittance", "K_react": K_REACT},
+    )
+    return m
 
 
 @pytest.fixture(scope="module")
-def react():
+def sense_react():
     with jax.enable_x64(False):
-        return Batch({
-            name: _scenario(**contact, reaction={"mode": "admittance", "K_react": K_REACT})
-            for name, contact in CONTACT.items()
-        })
+        return Batch(_sense_react_members())
 
 
 @pytest.fixture(scope="module")
@@ -228,15 +247,17 @@ def test_constant_force_is_estimated_within_half_a_percent(main):
 def test_estimate_gain_and_phase_match_first_order_filter(main, hz, k0):
     tr = main.tr(f"sine_{hz}_K{k0:g}")
     t = tr.t[I_WIN:]
-    f_in, fit_in = _sine_fit(t, tr.f_ext[I_WIN:, 0], hz, k0)
+    f_in, _ = _sine_fit(t, tr.f_ext[I_WIN:, 0], hz, k0)
     f_out, fit_out = _sine_fit(t, tr.f_hat[I_WIN:, 0], hz, k0)
     assert abs(f_in) == pytest.approx(2.0, rel=1e-4)
     # the estimate is a clean sinusoid (linear response): fit residual < 0.1% of the amplitude
     assert np.sqrt(np.mean((fit_out - tr.f_hat[I_WIN:, 0]) ** 2)) < 2e-3
     H = f_out / f_in
     Hc, Hd = _h_continuous(hz, k0), _h_discrete(hz, k0)
-    print(f"{hz} Hz K0={k0:g}: |H| {abs(H):.4f} (K0/(s+K0) {abs(Hc):.4f}), "
-          f"angle {np.angle(H):+.4f} ({np.angle(Hc):+.4f}) rad")
+    print(
+        f"{hz} Hz K0={k0:g}: |H| {abs(H):.4f} (K0/(s+K0) {abs(Hc):.4f}), "
+        f"angle {np.angle(H):+.4f} ({np.angle(Hc):+.4f}) rad"
+    )
     # Against the continuous K0/(jw + K0): within 2%. The sampled observer (one-step delay,
     # K0 dt = 0.01-0.03) departs from it by up to 1% in phase at 4 Hz, hence not tighter.
     assert abs(H) == pytest.approx(abs(Hc), rel=0.02)
@@ -257,12 +278,6 @@ def test_estimation_lag_is_the_filter_phase_delay(main, hz):
     assert abs(m.estimation_lag - delay) <= DT * LOG_EVERY * 0.51 + 1e-6
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="metrics.estimation_lag searches shifts up to MAX_LAG_S = 0.5 s; for a force of "
-    "period < 0.5 s (4 Hz: 0.25 s) a shift of one more period fits equally well and is "
-    "returned (0.30 s reported for a 48 ms delay at K0 = 10; 0.28 s for 28 ms at K0 = 30)",
-)
 @pytest.mark.parametrize("k0", SINE_K0)
 def test_estimation_lag_at_4_hz_is_not_aliased_by_a_period(main, k0):
     m = main.m(f"sine_4.0_K{k0:g}")
@@ -274,8 +289,9 @@ def test_estimation_lag_at_4_hz_is_not_aliased_by_a_period(main, k0):
 # (3) the residual is a first-order filter of the true external joint torque
 
 
-@pytest.mark.parametrize("name", ["ramp", "breathing_heartbeat", "heartbeat", "drift_x",
-                                  "breath_y"])
+@pytest.mark.parametrize(
+    "name", ["ramp", "breathing_heartbeat", "heartbeat", "drift_x", "breath_y"]
+)
 def test_residual_tracks_external_joint_torque(main, name):
     tr = main.tr(name)
     scale = np.abs(tr.tau_ext).max()
@@ -284,7 +300,7 @@ def test_residual_tracks_external_joint_torque(main, name):
     err = np.abs(tr.residual - pred).max() / scale
     print(f"{name}: max |r - filtered tau_ext| / max |tau_ext| = {err:.2e}")
     # Exact per-step recursion except for the linear interpolation of tau_ext inside each 10 ms
-    # log interval (error ~ (w T)^2 / 8 of the signal) and float32: measured <= 2e-3; 1% leaves
+    # log interval (error ~ (w T)^2 / 8 of the signal) and float32: measured <= 4e-4; 1% leaves
     # room yet catches a wrong gain (10% off K0: ~5e-2) or a missing sample of delay.
     assert err < 1e-2
     wrong = np.abs(tr.residual - _filter_logged(tr.tau_ext.astype(np.float64), 11.0)).max()
@@ -343,57 +359,67 @@ def test_rcm_error_bounded_for_each_profile_kind(main):
 # (5) trocar contact and reaction
 
 
-def test_admittance_reaction_lowers_contact_force_of_drifting_incision(main, react):
+def test_admittance_reaction_lowers_contact_force_of_drifting_incision(main, sense_react):
     for name in CONTACT:
-        off, adm = main.m(name), react.m(name)
-        print(f"{name}: contact force RMS off {off.contact_force_rms:.3f} N, admittance "
-              f"K_react={K_REACT} {adm.contact_force_rms:.3f} N; peak {off.contact_force_peak:.3f}"
-              f" -> {adm.contact_force_peak:.3f} N; rcm_error_max {adm.rcm_error_max:.4f} m")
+        off, adm = main.m(name), sense_react.m(name)
+        print(
+            f"{name}: contact force RMS off {off.contact_force_rms:.3f} N, admittance "
+            f"K_react={K_REACT} {adm.contact_force_rms:.3f} N; peak {off.contact_force_peak:.3f}"
+            f" -> {adm.contact_force_peak:.3f} N; rcm_error_max {adm.rcm_error_max:.4f} m"
+        )
     for name in ("drift_x", "drift_y"):
-        off, adm = main.m(name), react.m(name)
+        off, adm = main.m(name), sense_react.m(name)
         assert off.contact_force_rms > 0.3  # 5 mm against ~190 N/m wall + arm in series
         # the admittance loop (integral action on the force) removes the slow part: measured
         # roughly a halving over the 5 s run
         assert adm.contact_force_rms < 0.7 * off.contact_force_rms
         # because the trocar reference followed the incision
-        tr = react.tr(name)
+        tr = sense_react.tr(name)
         before = np.linalg.norm(main.tr(name).trocar_ref[-1] - tr.trocar_true[-1])
         after = np.linalg.norm(tr.trocar_ref[-1] - tr.trocar_true[-1])
         assert after < 0.6 * before
 
 
-def test_admittance_cannot_reduce_breathing_rate_contact_force_with_thesis_rcm_gain(main, react):
+def test_admittance_amplifies_breathing_rate_contact_force_at_thesis_rcm_gain(main, sense_react):
     """At 0.25 Hz the loop reference -> RCM point (K_rcm = 0.5 1/s: 72 deg lag), the observer
     (9 deg) and the admittance integrator (90 deg) lag by > 170 deg: the loop amplifies.
     A linear loop model predicts |1 / (1 + L)| ~ 1.2 for K_react = 0.005; measured 1.3."""
     for name in ("breath_x", "breath_y"):
-        assert react.m(name).contact_force_rms > main.m(name).contact_force_rms
+        assert sense_react.m(name).contact_force_rms > main.m(name).contact_force_rms
+
+
+def test_admittance_from_the_singular_start_stays_finite(sense_react):
+    tr = sense_react.tr("singular_start")
+    assert not sense_react.m("singular_start").diverged
+    assert np.all(np.isfinite(tr.trocar_ref))
 
 
 # ----------------------------------------------------------------------------------------------
 # (6) estimation error grows with encoder noise and model mismatch
 
 
-def test_estimation_error_grows_with_encoder_noise(noise):
-    e = [float(noise.m(f"noise_{n:g}").estimation_rms) for n in (0.0, 1e-5, 1e-4)]
-    print(f"velocity by differences, noise_std 0 / 1e-5 / 1e-4 rad: estimation RMS {e} N")
-    assert not any(bool(noise.m(n).diverged) for n in noise.names)
+def test_estimation_error_grows_with_encoder_noise(sense_react):
+    b = sense_react
+    e = [float(b.m(f"noise_{n:g}").estimation_rms) for n in NOISE_STD]
+    print(f"velocity by differences, noise_std {NOISE_STD} rad: estimation RMS {e} N")
+    assert not any(bool(b.m(f"noise_{n:g}").diverged) for n in NOISE_STD)
+    for n in NOISE_STD:  # K_react = 0: the admittance leaves the reference where it was
+        ref = b.tr(f"noise_{n:g}").trocar_ref
+        assert np.all(ref == ref[0])
     assert e[0] < e[1] < e[2]
+    # Differenced noise (n_k - n_{k-1}) / dt dominates and the loop is linear in it; same seed,
+    # so the error scales with noise_std: 1e-4 gives 10x the excess of 1e-5 (measured 10.0).
+    assert (e[2] - e[0]) / (e[1] - e[0]) == pytest.approx(10.0, rel=0.1)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="sim.control_step stores q_meas_prev = q_meas_new, a fresh measurement of the NEW "
-    "state, so the next step differences two measurements of the same state: qd_meas = "
-    "(noise3 - noise2) / dt, i.e. 0 without noise (1.16 N estimation error for 3 N instead of "
-    "2e-3 N). Storing q_meas_prev = q_meas restores it (checked on a patched copy).",
-)
-def test_velocity_by_differences_without_noise_matches_true_velocity(main, noise):
+def test_velocity_by_differences_without_noise_matches_true_velocity(main, sense_react):
     # Semi-implicit Euler: q_{n+1} = q_n + dt qd_{n+1}, so the backward difference of the
     # noise-free measurement is exactly the velocity and the estimate must be as good as with
     # true velocity (7e-4 relative), up to float32 cancellation in the difference (6e-5 rad/s).
-    assert noise.m("noise_0").estimation_rms_rel < 5e-3
-    assert noise.m("noise_0").estimation_rms < 3 * main.m("constant").estimation_rms + 0.01
+    # (Until 028acee the previous measurement was stored wrongly and this gave 1.16 N for 3 N.)
+    m = sense_react.m("noise_0")
+    assert m.estimation_rms_rel < 5e-3
+    assert m.estimation_rms < 3 * main.m("constant").estimation_rms + 0.01
 
 
 def test_estimation_error_grows_linearly_with_mass_mismatch(main):
@@ -408,28 +434,44 @@ def test_estimation_error_grows_linearly_with_mass_mismatch(main):
 # (7) the two physics backends agree
 
 
-def test_mjx_and_model_backends_agree():
-    short = {
+@pytest.fixture(scope="module")
+def short():
+    """0.3 s from the thesis start q0 = 0 (the approach moves the arm ~0.15 rad) with a 2 Hz
+    force, on both backends."""
+    cfg = {
         "timing": {"duration": 0.3, "settle_time": 0.0},
         "force": {"kind": "sine", "amplitude": 2.0, "frequency": 2.0, "t_on": 0.05},
     }
-    # q0 = 0 (the thesis start): the approach moves the arm by ~0.15 rad in 0.3 s
     with jax.enable_x64(False):
-        tr_model = _np(sim.simulate(make_scenario(short)))
-        tr_mjx = _np(sim.simulate(make_scenario({**short, "sim": {"backend": "mjx"}})))
+        return {
+            backend: _np(sim.simulate(make_scenario({**cfg, "sim": {"backend": backend}})))
+            for backend in ("model", "mjx")
+        }
+
+
+def test_mjx_and_model_backends_agree(short):
+    tr_model, tr_mjx = short["model"], short["mjx"]
     motion = np.abs(tr_model.q - tr_model.q[0]).max()
     dq = np.abs(tr_model.q - tr_mjx.q).max()
     dqd = np.abs(tr_model.qd - tr_mjx.qd).max()
     df = np.abs(tr_model.f_hat - tr_mjx.f_hat).max()
     print(f"motion {motion:.3f} rad; |dq| {dq:.2e} rad, |dqd| {dqd:.2e} rad/s, |df_hat| {df:.2e} N")
     assert motion > 0.05
-    assert not tr_mjx.diverged.any()
-    # Same equations (same consistent inertias, semi-implicit Euler, no damping so MuJoCo's
-    # implicit damping term is absent); different algorithms (MuJoCo's CRB/Cholesky, its own
-    # kinematics) round differently in float32: measured ~2e-7 rad. 1e-5 rad is the bound.
+    assert not tr_mjx.diverged.any() and not tr_model.diverged.any()
+    # Same equations (same consistent inertias, semi-implicit Euler, zero joint damping so
+    # MuJoCo's implicit damping plays no part); different algorithms (MuJoCo's CRB/Cholesky and
+    # kinematics vs rcm_jax's) round differently in float32: measured 2e-8 rad, 1e-6 rad/s and
+    # 9e-4 N (the estimate starts near the singularity). The bounds leave 10-500x and stay far
+    # below the motion and the force.
     assert dq < 1e-5
     assert dqd < 1e-3
     assert df < 1e-2
+
+
+@pytest.mark.parametrize("backend", ["model", "mjx"])
+def test_force_estimate_is_finite_at_the_singular_start(short, backend):
+    tr = short[backend]
+    assert np.all(np.isfinite(tr.f_hat)) and np.all(np.isfinite(tr.wrench_hat))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -442,11 +484,13 @@ def test_batch_equals_solo_runs(main, solo, name):
     # One vmapped program against one unbatched program: XLA may fuse differently, so float32
     # rounding may differ; measured bitwise equal here.
     for field in ("q", "qd", "e_rcm", "trocar_ref"):
-        np.testing.assert_allclose(getattr(got, field), getattr(want, field), rtol=0, atol=1e-6,
-                                   err_msg=field)
+        np.testing.assert_allclose(
+            getattr(got, field), getattr(want, field), rtol=0, atol=1e-6, err_msg=field
+        )
     for field in ("f_hat", "residual", "tau_cmd"):
-        np.testing.assert_allclose(getattr(got, field), getattr(want, field), rtol=0, atol=1e-4,
-                                   err_msg=field)
+        np.testing.assert_allclose(
+            getattr(got, field), getattr(want, field), rtol=0, atol=1e-4, err_msg=field
+        )
 
 
 # ----------------------------------------------------------------------------------------------

@@ -67,17 +67,34 @@ def _observe(params, K0, q0, qd0, p_hat0, f_base, point_local, t_on, link, n_ste
     return out
 
 
-def _run(params, *, f_base=F_BASE, qd0=None, p_hat0=None, K0=K0, link=4, point=POINT_LINK4,
-         t_on=T_ON, n_steps=N_STEPS):
+def _run(
+    params,
+    *,
+    f_base=F_BASE,
+    qd0=None,
+    p_hat0=None,
+    K0=K0,
+    link=4,
+    point=POINT_LINK4,
+    t_on=T_ON,
+    n_steps=N_STEPS,
+):
     dtype = params.mass.dtype
     q0 = jnp.asarray(Q_CONV, dtype)
     qd0 = jnp.zeros(7, dtype) if qd0 is None else jnp.asarray(qd0, dtype)
     if p_hat0 is None:
         p_hat0 = observer_init(params, q0, qd0).p_hat
     out = _observe(
-        params, jnp.full(7, K0, dtype), q0, qd0, jnp.asarray(p_hat0, dtype),
-        jnp.asarray(f_base, dtype), jnp.asarray(point, dtype), jnp.asarray(t_on, dtype),
-        link, n_steps,
+        params,
+        jnp.full(7, K0, dtype),
+        q0,
+        qd0,
+        jnp.asarray(p_hat0, dtype),
+        jnp.asarray(f_base, dtype),
+        jnp.asarray(point, dtype),
+        jnp.asarray(t_on, dtype),
+        link,
+        n_steps,
     )
     return [np.asarray(x, np.float64) for x in out]
 

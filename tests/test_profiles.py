@@ -124,8 +124,11 @@ def test_profile_is_differentiable_in_its_leaves():
 
 def _contact(k=300.0, c=5.0, p_inc0=(0.5, 0.5, 0.0), amp=(0.0, 0.0, 0.0), hz=0.25):
     return profiles.TrocarContact(
-        stiffness=jnp.asarray(k), damping=jnp.asarray(c), p_inc0=jnp.asarray(p_inc0),
-        motion_amp=jnp.asarray(amp), motion_hz=jnp.asarray(hz),
+        stiffness=jnp.asarray(k),
+        damping=jnp.asarray(c),
+        p_inc0=jnp.asarray(p_inc0),
+        motion_amp=jnp.asarray(amp),
+        motion_hz=jnp.asarray(hz),
     )
 
 
@@ -140,8 +143,10 @@ def test_contact_force_is_across_the_tool_axis(rng):
     for _ in range(20):
         p6, p7 = _tool(rng)
         v6, v7 = rng.normal(size=3), rng.normal(size=3)
-        ct = _contact(p_inc0=p6 + rng.uniform(0.1, 0.9) * (p7 - p6) + rng.normal(scale=0.01, size=3),
-                      amp=rng.normal(scale=0.005, size=3))
+        ct = _contact(
+            p_inc0=p6 + rng.uniform(0.1, 0.9) * (p7 - p6) + rng.normal(scale=0.01, size=3),
+            amp=rng.normal(scale=0.005, size=3),
+        )
         f, p_c, s = profiles.contact_force(ct, 0.8, p6, p7, v6, v7)
         u = (p7 - p6) / np.linalg.norm(p7 - p6)
         assert abs(np.dot(np.asarray(f), u)) < 1e-12 * max(1.0, np.linalg.norm(f))
@@ -167,8 +172,9 @@ def test_contact_spring_law_magnitude(rng):
     for _ in range(10):
         p6, p7 = _tool(rng)
         p_inc = p6 + 0.5 * (p7 - p6) + rng.normal(scale=0.01, size=3)
-        f, _, _ = profiles.contact_force(_contact(k=k, c=0.0, p_inc0=p_inc), 0.0, p6, p7,
-                                         np.zeros(3), np.zeros(3))
+        f, _, _ = profiles.contact_force(
+            _contact(k=k, c=0.0, p_inc0=p_inc), 0.0, p6, p7, np.zeros(3), np.zeros(3)
+        )
         # distance of p_inc from the tool line, by the cross-product formula (independent)
         d = np.linalg.norm(np.cross(p_inc - p6, p7 - p6)) / np.linalg.norm(p7 - p6)
         assert np.linalg.norm(f) == pytest.approx(k * d, rel=1e-10)
@@ -196,6 +202,7 @@ def test_incision_motion_and_its_velocity():
 
 def test_zero_stiffness_and_damping_switch_the_contact_off(rng):
     p6, p7 = _tool(rng)
-    f, _, _ = profiles.contact_force(profiles.no_contact(p6 + 0.01), 0.5, p6, p7,
-                                     rng.normal(size=3), rng.normal(size=3))
+    f, _, _ = profiles.contact_force(
+        profiles.no_contact(p6 + 0.01), 0.5, p6, p7, rng.normal(size=3), rng.normal(size=3)
+    )
     np.testing.assert_array_equal(f, np.zeros(3))

@@ -69,8 +69,13 @@ def test_force_kinds_map_to_profiles():
     ramp = {"kind": "ramp", "amplitude": 3.0, "ramp_duration": 2.0}
     assert f_at(ramp, 2.0)[1] == pytest.approx(1.5)
     assert f_at(ramp, 9.0)[1] == pytest.approx(3.0)
-    bh = {"kind": "breathing_heartbeat", "amplitude": 2.0, "frequency": 0.25,
-          "amplitude2": 0.5, "frequency2": 1.25}
+    bh = {
+        "kind": "breathing_heartbeat",
+        "amplitude": 2.0,
+        "frequency": 0.25,
+        "amplitude2": 0.5,
+        "frequency2": 1.25,
+    }
     s = 2.0 - 1.0
     want = 2.0 * math.sin(2 * math.pi * 0.25 * s) + 0.5 * math.sin(2 * math.pi * 1.25 * s)
     assert f_at(bh, 2.0)[1] == pytest.approx(want)
@@ -141,8 +146,9 @@ def test_load_scenario_round_trips_a_toml_file(tmp_path):
     loaded = load_scenario(path)
     built = make_scenario(TOML_DICT)
     assert jax.tree_util.tree_structure(loaded) == jax.tree_util.tree_structure(built)
-    for a, b in zip(jax.tree_util.tree_leaves(loaded), jax.tree_util.tree_leaves(built),
-                    strict=True):
+    for a, b in zip(
+        jax.tree_util.tree_leaves(loaded), jax.tree_util.tree_leaves(built), strict=True
+    ):
         np.testing.assert_array_equal(a, b)
     # and the file's values arrived where they belong
     assert loaded.n_steps == 4000 and loaded.log_every == 20
@@ -179,16 +185,22 @@ BAD = [
     ({"task": {"lambda0": [0.5]}}, r"task\.lambda0: expected a number"),
     ({"task": {"lambda0": 1.5}}, r"task\.lambda0: lambda must lie in \[0, 1\]"),
     ({"task": {"lambda0": -0.1}}, r"task\.lambda0"),
-    ({"task": {"lambda_schedule": [1.0, 1.2], "lambda_schedule_times": [0.0, 1.0]}},
-     r"task\.lambda_schedule"),
+    (
+        {"task": {"lambda_schedule": [1.0, 1.2], "lambda_schedule_times": [0.0, 1.0]}},
+        r"task\.lambda_schedule",
+    ),
     ({"task": {"lambda_schedule": [1.0, 0.5]}}, r"task\.lambda_schedule and task\.lambda_sched"),
-    ({"task": {"lambda_schedule": [1.0, 0.5], "lambda_schedule_times": [0.0, 0.0]}},
-     r"task\.lambda_schedule_times must start at 0 and increase"),
+    (
+        {"task": {"lambda_schedule": [1.0, 0.5], "lambda_schedule_times": [0.0, 0.0]}},
+        r"task\.lambda_schedule_times must start at 0 and increase",
+    ),
     ({"task": {"trocar_world": [3.0, 3.0, 0.0]}}, r"task\.trocar_world .* unreachable"),
     ({"observer": {"K_0": [2500.0] * 7}}, r"observer\.K_0\[0\] \* timing\.dt"),
     ({"observer": {"K_0": [10.0] * 6 + [2000.0]}}, r"observer\.K_0\[6\] \* timing\.dt"),
-    ({"observer": {"K_0": [100.0] * 7}, "timing": {"dt": 0.02, "duration": 10.0}},
-     r"observer\.K_0\[0\] \* timing\.dt"),
+    (
+        {"observer": {"K_0": [100.0] * 7}, "timing": {"dt": 0.02, "duration": 10.0}},
+        r"observer\.K_0\[0\] \* timing\.dt",
+    ),
     ({"observer": {"K_0": [0.0] * 7}}, r"observer\.K_0: expected values > 0"),
     ({"control": {"K_rcm": [0.5, -0.5, 0.5]}}, r"control\.K_rcm: expected values >= 0"),
     ({"torque": {"K_D": [-1.0] * 7}}, r"torque\.K_D"),
@@ -196,6 +208,7 @@ BAD = [
     ({"control": {"extended": 1}}, r"control\.extended: expected true or false"),
     ({"control": {"pinv": "qr"}}, r"control\.pinv: expected one of"),
     ({"reaction": {"mode": "sometimes"}}, r"reaction\.mode: expected one of"),
+    ({"reaction": {"period": 0.0}}, r"reaction\.period: expected values > 0"),
     ({"force": {"kind": "earthquake"}}, r"force\.kind: expected one of"),
     ({"sensing": {"velocity": "guess"}}, r"sensing\.velocity"),
     ({"sim": {"backend": "bullet"}}, r"sim\.backend"),
@@ -218,18 +231,33 @@ def test_invalid_scenarios_raise_naming_the_key(overrides, message):
 
 
 def test_validation_accepts_edge_values():
-    cfg = validate({
-        "task": {"lambda0": 1.0, "q0": Q_CONV},
-        "observer": {"K_0": [1999.0] * 7},  # K_0 dt = 1.999 < 2: stable (it rings, but is legal)
-        "control": {"K_rcm": [0.0, 0.0, 0.0]},
-        "timing": {"log_every": 1, "duration": 0.5},
-        "force": {"direction": [0.0, 0.6, 0.8]},
-    })
+    cfg = validate(
+        {
+            "task": {"lambda0": 1.0, "q0": Q_CONV},
+            "observer": {
+                "K_0": [1999.0] * 7
+            },  # K_0 dt = 1.999 < 2: stable (it rings, but is legal)
+            "control": {"K_rcm": [0.0, 0.0, 0.0]},
+            "timing": {"log_every": 1, "duration": 0.5},
+            "force": {"direction": [0.0, 0.6, 0.8]},
+        }
+    )
     assert cfg["task"]["lambda0"] == 1.0
     assert cfg["observer"]["K_0"] == [1999.0] * 7
     # every section of the schema is filled in
-    assert set(cfg) == {"task", "control", "torque", "observer", "timing", "force", "contact",
-                        "reaction", "sensing", "mismatch", "sim"}
+    assert set(cfg) == {
+        "task",
+        "control",
+        "torque",
+        "observer",
+        "timing",
+        "force",
+        "contact",
+        "reaction",
+        "sensing",
+        "mismatch",
+        "sim",
+    }
 
 
 def test_error_source_names_the_document():
