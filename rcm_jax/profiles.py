@@ -4,13 +4,14 @@ Every profile is a pytree of arrays, so a batch of profiles is a pytree with a l
 `jax.vmap` runs them in one call. All forces are in the world frame, in N, applied at the RCM
 point of the tool (the trocar contact).
 
-Amplitudes used by the shipped scenarios (the thesis prints none; see `DEFAULT_AMPLITUDES`):
-- Breathing at 0.25 Hz (adult resting rate 12-20 /min, i.e. 0.2-0.33 Hz) with a 2 N lateral
-  force, heartbeat at 1.2 Hz (72 bpm) with 0.5 N: lateral forces of a few newtons are what
-  laparoscopic trocars see from the abdominal wall (reported ranges of roughly 0.5-5 N).
-- Trocar contact: abdominal-wall stiffness across the tool 300 N/m and damping 5 N*s/m, with the
-  incision moving 5 mm (breathing, 0.25 Hz) across the tool; abdominal-wall excursions of
-  several millimetres to about a centimetre are typical of quiet breathing.
+Amplitudes used by the shipped scenarios (the thesis prints none; see `DEFAULT_AMPLITUDES`).
+The rates are physiological textbook values: resting adult breathing 12-20 breaths/min
+(0.2-0.33 Hz; 0.25 Hz used) and heart rate 60-100 beats/min (1.2 Hz used). The magnitudes are
+assumptions, stated as such, not measurements: 2 N lateral breathing load and 0.5 N heartbeat
+load on the tool at the port, 3 N constant; an abdominal-wall stiffness across the tool of
+300 N/m with 5 N*s/m damping and a 5 mm breathing excursion of the incision, which give contact
+forces of about 1 N. Sweeps over these values (see `sweeps/`) show how the conclusions depend
+on them.
 """
 
 from __future__ import annotations

@@ -266,7 +266,8 @@ def _write(out: Path, rows, timings, wall, backend, quick):
         f"{A['heartbeat_N']} N at {A['heartbeat_Hz']} Hz, trocar contact "
         f"{A['contact_stiffness_N_per_m']} N/m and {A['contact_damping_Ns_per_m']} N*s/m "
         f"with the incision moving {1000 * A['incision_motion_m']:.0f} mm in x and y at "
-        f"{A['breathing_Hz']} Hz (sources in `rcm_jax/profiles.py`).",
+        f"{A['breathing_Hz']} Hz (rates are physiological textbook values, magnitudes are "
+        "assumptions: see `rcm_jax/profiles.py`).",
         "",
         "| " + " | ".join(keys) + " |",
         "|" + "---|" * len(keys),

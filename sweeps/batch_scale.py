@@ -1,0 +1,118 @@
+"""One batched call over thousands of closed-loop scenarios, on both physics backends.
+
+Each member is the thesis scenario at the converged RCM pose with its own breathing force
+(frequency 0.1-2 Hz, amplitude 0.5-3 N, direction in the horizontal plane) and its own observer
+gain K_0 (2-100 /s). The script checks that the `model` and `mjx` backends agree on the same
+members, and reports wall time and env-steps per second (members x control steps / second, compile
+excluded, second call timed). Writes a markdown report.
+
+    python sweeps/batch_scale.py --sizes 256,4096 --duration 1.0 --out results/batch_scale.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import platform
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import rcm_jax
+from rcm_jax import sim
+from rcm_jax.metrics import batch_metrics, summarize
+from rcm_jax.scenario import make_scenario
+
+Q_CONV = [-1.7549582, -2.0145941, 1.395171, -1.1897038, -0.80003202, -1.1183525, 0.0]
+
+
+def members(n: int, duration: float, backend: str, seed: int = 0):
+    sc = make_scenario({
+        "task": {"q0": Q_CONV},
+        "force": {"kind": "sine", "amplitude": 1.0, "frequency": 0.25, "t_on": 0.1},
+        "timing": {"duration": duration, "log_every": 10, "settle_time": 0.1},
+        "sim": {"backend": backend},
+    })
+    rng = np.random.default_rng(seed)
+    hz = rng.uniform(0.1, 2.0, n)
+    amp = rng.uniform(0.5, 3.0, n)
+    ang = rng.uniform(0, 2 * np.pi, n)
+    u = np.stack([np.cos(ang), np.sin(ang), np.zeros(n)], 1)
+    k0 = np.exp(rng.uniform(np.log(2.0), np.log(100.0), n))
+    batch = sim.tile(sc, n)
+    force = dataclasses.replace(
+        batch.force,
+        sine_amp=jnp.asarray(amp[:, None] * u, batch.force.sine_amp.dtype),
+        sine_hz=jnp.asarray(hz, batch.force.sine_hz.dtype),
+    )
+    return batch.replace(force=force, K_0=jnp.asarray(np.repeat(k0[:, None], 7, 1), batch.K_0.dtype))
+
+
+def timed(batch):
+    t0 = time.perf_counter()
+    traj = sim.simulate_batch(batch)
+    jax.block_until_ready(traj)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    traj = sim.simulate_batch(batch)
+    jax.block_until_ready(traj)
+    return traj, first, time.perf_counter() - t0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="256,4096")
+    ap.add_argument("--duration", type=float, default=1.0, help="s of simulated time per member")
+    ap.add_argument("--backends", default="model,mjx")
+    ap.add_argument("--check", type=int, default=64, help="members compared across backends")
+    ap.add_argument("--out", default="results/batch_scale.md")
+    args = ap.parse_args(argv)
+    p = rcm_jax.lwr4plus()
+    sizes = [int(s) for s in args.sizes.split(",")]
+    backends = args.backends.split(",")
+    lines = [
+        "# Batched closed loop: thousands of scenarios in one call",
+        "",
+        f"Command: `python sweeps/batch_scale.py --sizes {args.sizes} --duration "
+        f"{args.duration} --backends {args.backends}`",
+        f"Device: {jax.devices()[0].device_kind} ({jax.default_backend()}), host "
+        f"{platform.machine()}, JAX {jax.__version__}, float32.",
+        "",
+        "| backend | members | control steps | compile+run s | run s | env-steps/s | "
+        "diverged | mean est. RMS rel |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    trajs = {}
+    for backend in backends:
+        for n in sizes:
+            batch = members(n, args.duration, backend)
+            traj, first, run = timed(batch)
+            m = batch_metrics(traj, batch, p.q_min, p.q_max)
+            steps = batch.n_steps
+            rate = n * steps / run
+            lines.append(
+                f"| {backend} | {n} | {steps} | {first:.1f} | {run:.2f} | {rate:.3g} | "
+                f"{int(np.sum(m.diverged))} | "
+                f"{float(summarize(m.estimation_rms_rel, m.diverged)):.4f} |"
+            )
+            print(lines[-1], flush=True)
+            trajs[(backend, n)] = traj
+    if "model" in backends and "mjx" in backends:
+        n = sizes[0]
+        k = min(args.check, n)
+        a, b = trajs[("model", n)], trajs[("mjx", n)]
+        dq = float(jnp.max(jnp.abs(a.q[:k] - b.q[:k])))
+        df = float(jnp.max(jnp.abs(a.f_hat[:k] - b.f_hat[:k])))
+        lines += ["", f"Backends agree on the first {k} members of the {n}-member batch: "
+                  f"max |q_model - q_mjx| = {dq:.2e} rad, max |f_hat difference| = {df:.2e} N."]
+    text = "\n".join(lines) + "\n"
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
