@@ -347,26 +347,36 @@ def control_step(models: Models, sc: Scenario, s: LoopState):
     return new, row
 
 
-def rollout(models: Models, sc: Scenario, progress: bool = False) -> Trajectory:
+def rollout(
+    models: Models, sc: Scenario, progress: bool = False, remat: bool = False
+) -> Trajectory:
     """Simulate `sc` with given models; the trajectory holds every `sc.log_every`-th step.
 
     One `lax.scan` over logged samples, each an inner scan over the unlogged steps, so memory is
     bounded by the number of samples. Pure: jit it, vmap it, differentiate it. With `progress`,
-    about 50 updates are sent to `rcm_jax.progress` through `jax.debug.callback`.
+    about 50 updates are sent to `rcm_jax.progress` through `jax.debug.callback`. With `remat`,
+    each control step is wrapped in `jax.checkpoint`, so reverse-mode memory grows with the
+    horizon by one loop state per step instead of all the step's intermediates.
     """
     if sc.n_steps % sc.log_every:
         raise ValueError(f"log_every ({sc.log_every}) must divide n_steps ({sc.n_steps})")
     state = init_state(models, sc)
 
+    def step_fn(s):
+        return control_step(models, sc, s)
+
+    if remat:
+        step_fn = jax.checkpoint(step_fn)
+
     def unlogged(s, _):
-        s, _ = control_step(models, sc, s)
+        s, _ = step_fn(s)
         return s, None
 
     n_samples = sc.n_steps // sc.log_every
     every = max(1, n_samples // 50)
 
     def sample(s, i):
-        s, row = control_step(models, sc, s)
+        s, row = step_fn(s)
         if sc.log_every > 1:
             s, _ = jax.lax.scan(unlogged, s, None, length=sc.log_every - 1)
         if progress:

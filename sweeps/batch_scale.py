@@ -30,12 +30,14 @@ Q_CONV = [-1.7549582, -2.0145941, 1.395171, -1.1897038, -0.80003202, -1.1183525,
 
 
 def members(n: int, duration: float, backend: str, seed: int = 0):
-    sc = make_scenario({
-        "task": {"q0": Q_CONV},
-        "force": {"kind": "sine", "amplitude": 1.0, "frequency": 0.25, "t_on": 0.1},
-        "timing": {"duration": duration, "log_every": 10, "settle_time": 0.1},
-        "sim": {"backend": backend},
-    })
+    sc = make_scenario(
+        {
+            "task": {"q0": Q_CONV},
+            "force": {"kind": "sine", "amplitude": 1.0, "frequency": 0.25, "t_on": 0.1},
+            "timing": {"duration": duration, "log_every": 10, "settle_time": 0.1},
+            "sim": {"backend": backend},
+        }
+    )
     rng = np.random.default_rng(seed)
     hz = rng.uniform(0.1, 2.0, n)
     amp = rng.uniform(0.5, 3.0, n)
@@ -48,7 +50,9 @@ def members(n: int, duration: float, backend: str, seed: int = 0):
         sine_amp=jnp.asarray(amp[:, None] * u, batch.force.sine_amp.dtype),
         sine_hz=jnp.asarray(hz, batch.force.sine_hz.dtype),
     )
-    return batch.replace(force=force, K_0=jnp.asarray(np.repeat(k0[:, None], 7, 1), batch.K_0.dtype))
+    return batch.replace(
+        force=force, K_0=jnp.asarray(np.repeat(k0[:, None], 7, 1), batch.K_0.dtype)
+    )
 
 
 def timed(batch):
@@ -106,8 +110,11 @@ def main(argv=None):
         a, b = trajs[("model", n)], trajs[("mjx", n)]
         dq = float(jnp.max(jnp.abs(a.q[:k] - b.q[:k])))
         df = float(jnp.max(jnp.abs(a.f_hat[:k] - b.f_hat[:k])))
-        lines += ["", f"Backends agree on the first {k} members of the {n}-member batch: "
-                  f"max |q_model - q_mjx| = {dq:.2e} rad, max |f_hat difference| = {df:.2e} N."]
+        lines += [
+            "",
+            f"Backends agree on the first {k} members of the {n}-member batch: "
+            f"max |q_model - q_mjx| = {dq:.2e} rad, max |f_hat difference| = {df:.2e} N.",
+        ]
     text = "\n".join(lines) + "\n"
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)
