@@ -134,7 +134,7 @@ def _tool_state(params: ArmParams, q, qd, lam):
 
 
 def _external_force(sc: Scenario, true: ArmParams, q, qd, lam, t):
-    """World force (3,) N on the tool and its point in DH frame 7 (3,) m (fixed to link 7)."""
+    """World force (3,) N on the tool, its point in DH frame 7 (3,) m, and the tool state."""
     st = _tool_state(true, q, qd, lam)
     f_contact, p_c, _ = profiles.contact_force(
         sc.contact, t, st["p6"], st["p7"], st["v6"], st["v7"]
@@ -145,7 +145,7 @@ def _external_force(sc: Scenario, true: ArmParams, q, qd, lam, t):
     p_app_b = st["p6_b"] + lam_c * (st["p7_b"] - st["p6_b"])
     T7 = st["frames"][7]
     p_local = T7[:3, :3].T @ (p_app_b - T7[:3, 3])
-    return f_profile + f_contact, p_local
+    return f_profile + f_contact, p_local, st
 
 
 def _fraction(st, p_c_world):
@@ -257,11 +257,11 @@ def control_step(models: Models, sc: Scenario, s: LoopState):
         n = rnea(nominal, q_meas, qd_meas, jnp.zeros_like(q_meas))
         tau = B @ (sc.K_P * (q_d - q_meas) + sc.K_D * (xdot[:7] - qd_meas)) + n
     # --- environment and physics
-    f_world, p_local = _external_force(sc, models.true, s.q, s.qd, s.lam, t)
+    f_world, p_local, st_true = _external_force(sc, models.true, s.q, s.qd, s.lam, t)
     physics = _physics_mjx if sc.backend == "mjx" else _physics_model
     q, qd, data = physics(models, sc, s.q, s.qd, tau, f_world, p_local, s.mjx_data)
     # --- observer on this period's measurement and torque, and force estimate
-    obs = observer_update(nominal, sc.K_0, s.observer, q_meas, qd_meas, tau, dt, B=B)
+    obs = observer_update(nominal, sc.K_0, s.observer, q_meas, qd_meas, tau, dt, B=B, n=n)
     st_meas = _tool_state(nominal, q_meas, qd_meas, s.lam)
     J_c = st_meas["J6"] + s.lam * (st_meas["J7"] - st_meas["J6"])  # (3, 7), eq. 3.6 linear part
     f_hat_b = force_from_residual(J_c, obs.r)
@@ -306,7 +306,6 @@ def control_step(models: Models, sc: Scenario, s: LoopState):
         mjx_data=data,
     )
     # --- log row (state at the start of this period, estimates of this period)
-    st_true = _tool_state(models.true, s.q, s.qd, s.lam)
     T7 = st_true["frames"][7]
     p_app_b = T7[:3, :3] @ p_local + T7[:3, 3]
     J_app = point_jacobian(st_true["frames"], 7, p_app_b)[:3]
