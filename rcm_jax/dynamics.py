@@ -165,7 +165,15 @@ def beta(params: ArmParams, q, qd) -> jax.Array:
 
 
 def forward_dynamics(
-    params: ArmParams, q, qd, tau, f_ext=None, link: int = 7, point_local=None, gravity=None
+    params: ArmParams,
+    q,
+    qd,
+    tau,
+    f_ext=None,
+    link: int = 7,
+    point_local=None,
+    gravity=None,
+    implicit_damping=None,
 ) -> jax.Array:
     """Joint accelerations from eq. 2.23: `B qdd + c + g + F_v qd = tau + J_c^T f_ext`.
 
@@ -173,6 +181,8 @@ def forward_dynamics(
         q: (7,) rad; qd: (7,) rad/s; tau: (7,) N*m joint torques.
         f_ext: (3,) N external point force in the base frame (None for none), applied at
             `point_local` (3,) m of DH frame `link` (default: the frame origin).
+        implicit_damping: (7,) N*m*s/rad, `h D` of a linearly-implicit Euler step: solves
+            `(B + h D) qdd = rhs`, which keeps stiff joint friction stable (None: plain B).
     Returns:
         qdd: (7,) rad/s^2.
     """
@@ -188,4 +198,7 @@ def forward_dynamics(
         else:
             point = T[:3, :3] @ check_shape("point_local", point_local, (3,)) + T[:3, 3]
         rhs = rhs + point_jacobian(frames, link, point)[:3].T @ f_ext
-    return jnp.linalg.solve(crba(params, q), rhs)
+    B = crba(params, q)
+    if implicit_damping is not None:
+        B = B + jnp.diag(implicit_damping)
+    return jnp.linalg.solve(B, rhs)

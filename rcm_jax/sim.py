@@ -157,15 +157,35 @@ def _unmodelled(sc: Scenario, qd):
     return -sc.joint_damping * qd - sc.coulomb * jnp.tanh(qd / COULOMB_SMOOTHING)
 
 
+def _unmodelled_slope(sc: Scenario, qd):
+    """-d(unmodelled torque)/d qd >= 0: (7,) N*m*s/rad, the friction's damping."""
+    sech2 = 1.0 - jnp.tanh(qd / COULOMB_SMOOTHING) ** 2
+    return sc.joint_damping + sc.coulomb * sech2 / COULOMB_SMOOTHING
+
+
 def _physics_model(models: Models, sc: Scenario, q, qd, tau, f_world, p_local, data):
-    """Semi-implicit Euler substeps with rcm_jax's forward dynamics (the `model` backend)."""
+    """Semi-implicit Euler substeps with rcm_jax's forward dynamics (the `model` backend).
+
+    The unmodelled friction is integrated linearly-implicitly, `(B + h D) qdd = rhs` with D its
+    damping: smoothed Coulomb friction on a wrist joint (B ~ 1e-3 kg*m^2) is far too stiff for an
+    explicit step, whose linearisation then explodes (gradients of 1e28 over 2 s were seen).
+    """
     h = sc.dt / sc.n_substeps
     R = models.true.T_world_base[:3, :3]
     f_base = R.T @ f_world
 
     def sub(carry, _):
         q, qd = carry
-        qdd = forward_dynamics(models.true, q, qd, tau + _unmodelled(sc, qd), f_base, 7, p_local)
+        qdd = forward_dynamics(
+            models.true,
+            q,
+            qd,
+            tau + _unmodelled(sc, qd),
+            f_base,
+            7,
+            p_local,
+            implicit_damping=h * _unmodelled_slope(sc, qd),
+        )
         qd = qd + h * qdd
         return (q + h * qd, qd), None
 
@@ -174,7 +194,11 @@ def _physics_model(models: Models, sc: Scenario, q, qd, tau, f_world, p_local, d
 
 
 def _physics_mjx(models: Models, sc: Scenario, q, qd, tau, f_world, p_local, data):
-    """`mjx.step` substeps on the MJCF (the `mjx` backend); force via xfrc_applied on link 7."""
+    """`mjx.step` substeps on the MJCF (the `mjx` backend); force via xfrc_applied on link 7.
+
+    Unmodelled friction enters explicitly through qfrc_applied (unlike the `model` backend's
+    linearly-implicit step), so stiff Coulomb friction wants smaller substeps here.
+    """
     from mujoco import mjx
 
     m = models.mjx_model
