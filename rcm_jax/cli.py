@@ -61,6 +61,24 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _cmd_tune(args) -> int:
+    import time
+    from pathlib import Path
+
+    from rcm_jax.tune_run import load_tune_config, random_search, run_tuning, write_report
+
+    cfg = load_tune_config(args.file)
+    out = Path(args.out)
+    result = run_tuning(cfg, checkpoint=out / "checkpoint.pkl")
+    if not result["finished"]:
+        print("tune: stopped before the end; run again to resume")
+        return 1
+    t0 = time.perf_counter()
+    best, _ = random_search(cfg, result["steps_done"], result["train"], result["loss"], cfg.seed)
+    write_report(cfg, result, out, time.perf_counter() - t0, best)
+    return 0
+
+
 def _cmd_mjcf(args) -> int:
     from rcm_jax.mjcf import write_mjcf
 
@@ -119,6 +137,11 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="output directory (default results/simulate/NAME)")
     p.add_argument("--backend", choices=("model", "mjx"), default=None)
     p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("tune", help="tune gains by gradients through closed-loop rollouts")
+    p.add_argument("file", help="tuning file, e.g. sweeps/tune_default.toml")
+    p.add_argument("--out", default="results/tuning")
+    p.set_defaults(func=_cmd_tune)
 
     p = sub.add_parser("mjcf", help="fit consistent inertias and write the MJCF model")
     p.add_argument("--out", default="mjcf/lwr4plus.xml")

@@ -204,4 +204,5 @@ def contact_force(contact: TrocarContact, t, p6, p7, v6, v7):
     u = axis / jnp.sqrt(length2)
     across = jnp.eye(3, dtype=p6.dtype) - jnp.outer(u, u)
     f = across @ (contact.stiffness * (p_inc - p_c) + contact.damping * (v_inc - v_c))
+    f = jnp.where(contact.stiffness > 0, f, jnp.zeros_like(f))  # stiffness 0: no contact
     return f, p_c, s

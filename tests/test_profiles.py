@@ -184,7 +184,8 @@ def test_contact_spring_law_magnitude(rng):
 
 def test_contact_damping_opposes_relative_velocity_across_axis():
     p6, p7 = np.zeros(3), np.array([0.0, 0.0, 0.308])
-    ct = _contact(k=0.0, c=5.0, p_inc0=(0.0, 0.0, 0.15))
+    # incision on the tool axis: the spring part is zero and only the damping acts
+    ct = _contact(k=1.0, c=5.0, p_inc0=(0.0, 0.0, 0.15))
     v = np.array([0.2, -0.1, 0.7])  # the tool translating; its axial part is free
     f, _, _ = profiles.contact_force(ct, 0.0, p6, p7, v, v)
     np.testing.assert_allclose(f, -5.0 * np.array([0.2, -0.1, 0.0]), atol=1e-12)

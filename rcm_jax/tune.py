@@ -1,0 +1,170 @@
+"""Gradient-based gain tuning through whole closed-loop rollouts (optax).
+
+Tuned gains live in an unconstrained vector space where every point is a valid gain set:
+positive gains as logarithms, the observer gains as `K0_i dt = sigmoid(theta_i)` in (0, 1)
+(stable and free of ringing). The loss is evaluated on a batch of scenarios (one vmapped,
+rematerialised rollout) and differentiated with `jax.value_and_grad`; the optimizer is
+`clip_by_global_norm -> adam(schedule)` inside `optax.apply_if_finite`, which skips and counts
+non-finite updates. Pure functions (`init`, `apply_gains`, `loss_terms`) are separate from the
+driver `run_tuning`, which checkpoints, resumes and reports.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from rcm_jax import sim
+from rcm_jax.params import ArmParams
+from rcm_jax.scenario import Scenario
+
+TUNABLE = ("K_rcm", "K_t", "K_0", "K_react", "K_lambda", "K_range")
+# search box of the random-search baseline, and of valid initial values: (low, high)
+SEARCH_BOX = {
+    "K_rcm": (0.1, 20.0),  # 1/s
+    "K_t": (0.1, 20.0),  # 1/s
+    "K_0": (0.002, 0.5),  # K0 * dt
+    "K_react": (1e-4, 0.1),  # m/(N*s)
+    "K_lambda": (0.05, 5.0),
+    "K_range": (0.01, 20.0),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class LossWeights:
+    """Weights of the loss terms (each term is dimensionless, see `loss_terms`)."""
+
+    estimation: float = 1.0
+    rcm: float = 0.1  # per mm RMS RCM error
+    task: float = 0.02  # per mm RMS P6 task error
+    torque: float = 0.1  # per (RMS commanded torque / tau_max)^2
+    joint_limit: float = 1.0
+    contact: float = 0.5  # per N RMS contact force
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"loss.{f.name}: expected a finite number >= 0, got {v!r}")
+
+
+class LossTerms(NamedTuple):
+    estimation: jax.Array  # RMS |f_hat - f_ext| / (force amplitude + contact scale), t >= settle
+    rcm: jax.Array  # RMS RCM error, mm
+    task: jax.Array  # RMS task error, mm
+    torque: jax.Array  # mean (tau / tau_max)^2
+    joint_limit: jax.Array  # mean squared intrusion into a 0.1 rad band at the limits, / 0.1^2
+    contact: jax.Array  # RMS |f_ext| of the trocar contact, N
+
+    def total(self, w: LossWeights) -> jax.Array:
+        return (
+            w.estimation * self.estimation
+            + w.rcm * self.rcm
+            + w.task * self.task
+            + w.torque * self.torque
+            + w.joint_limit * self.joint_limit
+            + w.contact * self.contact
+        )
+
+
+def _logit(p):
+    return jnp.log(p) - jnp.log1p(-p)
+
+
+def init(sc: Scenario, names: tuple[str, ...]) -> dict[str, jax.Array]:
+    """Unconstrained parameters theta for the gains of `sc` (one unbatched scenario)."""
+    unknown = [n for n in names if n not in TUNABLE]
+    if unknown:
+        raise ValueError(f"tune.params: unknown {unknown}; expected names from {list(TUNABLE)}")
+    if not names:
+        raise ValueError("tune.params: expected at least one gain to tune")
+    theta = {}
+    for n in names:
+        if n == "K_0":
+            theta[n] = _logit(jnp.clip(sc.K_0 * sc.dt, 1e-6, 1 - 1e-6))
+        elif n in ("K_rcm", "K_t", "K_lambda", "K_range"):
+            theta[n] = jnp.log(jnp.maximum(getattr(sc.gains, n), 1e-6))
+        else:
+            theta[n] = jnp.log(jnp.maximum(sc.K_react, 1e-6))
+    return theta
+
+
+def gains_of(theta: dict, dt: float) -> dict[str, jax.Array]:
+    """Physical gains from theta: K_rcm, K_t (3,) 1/s; K_0 (7,) 1/s; K_react () m/(N*s)."""
+    out = {}
+    for n, v in theta.items():
+        out[n] = jax.nn.sigmoid(v) / dt if n == "K_0" else jnp.exp(v)
+    return out
+
+
+def apply_gains(theta: dict, sc: Scenario) -> Scenario:
+    """`sc` (batched or not) with the gains of theta broadcast into it."""
+    g = gains_of(theta, sc.dt)
+    gains = sc.gains
+    changes = {}
+    for n, v in g.items():
+        if n == "K_0":
+            changes["K_0"] = jnp.broadcast_to(v, sc.K_0.shape).astype(sc.K_0.dtype)
+        elif n == "K_react":
+            changes["K_react"] = jnp.broadcast_to(v, sc.K_react.shape).astype(sc.K_react.dtype)
+        else:
+            old = getattr(gains, n)
+            gains = dataclasses.replace(
+                gains, **{n: jnp.broadcast_to(v, old.shape).astype(old.dtype)}
+            )
+    return sc.replace(gains=gains, **changes)
+
+
+def loss_terms(traj: sim.Trajectory, sc: Scenario, params: ArmParams) -> LossTerms:
+    """Loss terms of one trajectory (differentiable).
+
+    Every window is fixed by the scenario (`t >= settle_time`, and `t >= force.t_on` for the
+    estimate), never by the tuned gains: a window that starts 5/K_0 after the force (as in
+    `rcm_jax.metrics`) lets the optimizer shrink K_0 until the window is empty.
+    """
+    t = traj.t
+    settled = (t >= sc.settle_time).astype(traj.e_rcm.dtype)
+    obs = settled * (t >= sc.force.t_on).astype(traj.e_rcm.dtype)
+
+    def mean(x, w):
+        return jnp.sum(x * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+    err2 = jnp.sum((traj.f_hat - traj.f_ext) ** 2, axis=-1)
+    f2 = jnp.sum(traj.f_ext**2, axis=-1)
+    # normaliser fixed by the scenario, not by the gains (with a contact, f_ext depends on them):
+    # the profile's amplitude plus the contact's nominal force, stiffness * incision motion
+    contact_scale = jnp.where(
+        sc.contact.stiffness > 0, sc.contact.stiffness * jnp.linalg.norm(sc.contact.motion_amp), 0.0
+    )
+    scale = sc.force.amplitude + contact_scale + 1e-3
+    est = jnp.sqrt(mean(err2, obs) + 1e-12) / scale
+    rcm = 1e3 * jnp.sqrt(mean(traj.e_rcm**2, settled) + 1e-18)
+    task = 1e3 * jnp.sqrt(mean(traj.e_task**2, settled) + 1e-18)
+    torque = mean(jnp.mean((traj.tau_cmd / params.tau_max) ** 2, axis=-1), settled)
+    band = 0.1
+    intrusion = jnp.maximum(0.0, band - jnp.minimum(traj.q - params.q_min, params.q_max - traj.q))
+    limit = jnp.mean(jnp.sum(intrusion**2, axis=-1)) / band**2
+    contact = jnp.where(sc.contact.stiffness > 0, jnp.sqrt(mean(f2, settled) + 1e-12), 0.0)
+    return LossTerms(est, rcm, task, torque, limit, contact)
+
+
+def make_loss(params: ArmParams, weights: LossWeights, backend_batch: Scenario):
+    """loss(theta, batch) -> (scalar, LossTerms averaged over members); pure, jit-able."""
+    nominal, consistent, mjx_base = sim._inputs(backend_batch, params)
+
+    def one(theta, sc):
+        sc = apply_gains(theta, sc)
+        models = sim.models_for(nominal, consistent, mjx_base, sc)
+        traj = sim.rollout(models, sc, remat=True)
+        return loss_terms(traj, sc, nominal)
+
+    def loss(theta, batch):
+        terms = jax.vmap(one, in_axes=(None, 0))(theta, batch)
+        terms = LossTerms(*(jnp.mean(x) for x in terms))
+        return terms.total(weights), terms
+
+    return loss
