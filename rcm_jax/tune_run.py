@@ -437,7 +437,8 @@ def write_report(
         f"{cfg.set['n_train']} training and {cfg.set['n_val']} validation scenarios of "
         f"{cfg.horizon} s; {result['steps_done']} gradient steps ({result['skipped']} skipped as "
         "non-finite); the random search used the same number of training-set rollouts. "
-        "est_rms_rel: RMS |f_hat - f_ext| / RMS |f_ext| over t >= settle_time, the same window "
+        "est_rms_rel: RMS |f_hat - f_ext| / (force amplitude + contact stiffness * incision "
+        "motion) over t >= settle_time, the same window "
         "for every gain set.",
         "",
         "| " + " | ".join(keys) + " |",
