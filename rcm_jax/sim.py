@@ -24,7 +24,7 @@ from rcm_jax import profiles
 from rcm_jax import progress as _progress
 from rcm_jax.dynamics import crba, forward_dynamics, rnea
 from rcm_jax.kinematic_sim import kahan_add
-from rcm_jax.kinematics import forward_kinematics, point_jacobian, tool_points
+from rcm_jax.kinematics import forward_kinematics, point_jacobian, tool_points, world_to_base
 from rcm_jax.observer import (
     ObserverState,
     force_from_residual,
@@ -32,7 +32,7 @@ from rcm_jax.observer import (
     observer_update,
 )
 from rcm_jax.params import ArmParams
-from rcm_jax.rcm import RCMTarget, rcm_control, rcm_point
+from rcm_jax.rcm import RCMTarget, p6_target, rcm_control, rcm_point
 from rcm_jax.scenario import Scenario
 
 COULOMB_SMOOTHING = 0.01  # rad/s: Coulomb friction -c tanh(qd / 0.01), smooth for gradients
@@ -100,11 +100,6 @@ def _lambda_d(sc: Scenario, t):
     return sc.schedule_values[jnp.clip(k, 0, sc.schedule_values.shape[0] - 1)]
 
 
-def _to_base(params: ArmParams, p_world):
-    T = params.T_world_base
-    return T[:3, :3].T @ (p_world - T[:3, 3])
-
-
 def _psi_base(params: ArmParams, psi_world):
     d = jnp.stack([jnp.cos(psi_world), jnp.sin(psi_world), jnp.zeros_like(psi_world)])
     d = params.T_world_base[:3, :3].T @ d
@@ -136,21 +131,16 @@ def _tool_state(params: ArmParams, q, qd, lam):
 def _external_force(sc: Scenario, true: ArmParams, q, qd, lam, t):
     """World force (3,) N on the tool, its point in DH frame 7 (3,) m, and the tool state."""
     st = _tool_state(true, q, qd, lam)
-    f_contact, p_c, _ = profiles.contact_force(
+    f_contact, _, s_c = profiles.contact_force(
         sc.contact, t, st["p6"], st["p7"], st["v6"], st["v7"]
     )
     f_profile = profiles.force_at(sc.force, t)
     # The profile acts at the RCM point, the tissue at the incision point of the tool.
-    lam_c = jnp.where(sc.contact.stiffness > 0, _fraction(st, p_c), lam)
+    lam_c = jnp.where(sc.contact.stiffness > 0, s_c, lam)
     p_app_b = st["p6_b"] + lam_c * (st["p7_b"] - st["p6_b"])
     T7 = st["frames"][7]
     p_local = T7[:3, :3].T @ (p_app_b - T7[:3, 3])
     return f_profile + f_contact, p_local, st
-
-
-def _fraction(st, p_c_world):
-    axis = st["p7"] - st["p6"]
-    return jnp.dot(p_c_world - st["p6"], axis) / jnp.dot(axis, axis)
 
 
 def _unmodelled(sc: Scenario, qd):
@@ -270,7 +260,10 @@ def control_step(models: Models, sc: Scenario, s: LoopState):
     # --- RCM control law on the reference chain (base frame)
     lambda_d = _lambda_d(sc, t)
     target = RCMTarget(
-        _to_base(nominal, s.trocar_ref), lambda_d, sc.gamma_d, _psi_base(nominal, sc.psi_d_world)
+        world_to_base(nominal, s.trocar_ref),
+        lambda_d,
+        sc.gamma_d,
+        _psi_base(nominal, sc.psi_d_world),
     )
     xdot, _ = rcm_control(nominal, sc.gains, s.q_d, s.lam, target, sc.options)
     x_d, x_comp = kahan_add(jnp.concatenate([s.q_d, s.lam[None]]), s.x_comp, dt * xdot)
@@ -353,16 +346,7 @@ def control_step(models: Models, sc: Scenario, s: LoopState):
         tau_cmd=tau,
         e_rcm=jnp.linalg.norm(s.trocar_ref - st_true["p_rcm"]),
         e_task=jnp.linalg.norm(
-            _to_base(nominal, s.trocar_ref)
-            + lambda_d
-            * nominal.tool_offset
-            * jnp.stack(
-                [
-                    jnp.cos(sc.gamma_d) * jnp.cos(target.psi_d),
-                    jnp.cos(sc.gamma_d) * jnp.sin(target.psi_d),
-                    jnp.sin(sc.gamma_d),
-                ]
-            )
+            p6_target(target.p_trocar, lambda_d, nominal.tool_offset, sc.gamma_d, target.psi_d)
             - st_true["p6_b"]
         ),
         diverged=s.diverged,
