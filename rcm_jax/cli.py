@@ -1,4 +1,5 @@
-"""Command line: `rcm-jax demo | reproduce | simulate | kinematic | mjcf | consistent`."""
+"""Command line: `rcm-jax demo | reproduce | simulate | kinematic | tune | bench | mjcf |
+consistent`."""
 
 from __future__ import annotations
 
@@ -58,6 +59,26 @@ def _cmd_simulate(args) -> int:
     for k, v in metrics.items():
         print(f"{k:28s} {v}")
     print(f"wrote {out}/trajectory.npz and metrics.json")
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    import shlex
+    from pathlib import Path
+
+    from rcm_jax.bench import run_bench
+
+    lines = run_bench(args)
+    command = "rcm-jax bench " + " ".join(shlex.quote(a) for a in args.argv)
+    text = "\n".join(["# rcm-jax bench", "", f"Command: `{command}`", "", *lines]) + "\n"
+    print(text)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_suffix(".tmp")
+        tmp.write_text(text)
+        tmp.replace(out)
+        print(f"wrote {out}")
     return 0
 
 
@@ -143,6 +164,19 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="results/tuning")
     p.set_defaults(func=_cmd_tune)
 
+    p = sub.add_parser("bench", help="throughputs side by side (see rcm_jax.bench)")
+    p.add_argument("--parts", default="rollout,grad,kernels,reference,compile")
+    p.add_argument("--backends", default="model,mjx")
+    p.add_argument("--sizes", default="1,64,1024", help="batch sizes of the model backend")
+    p.add_argument("--mjx-sizes", default="1,64,1024", help="batch sizes of the mjx backend")
+    p.add_argument("--duration", type=float, default=1.0, help="simulated s per rollout")
+    p.add_argument("--grad-sizes", default="64", help="batch sizes of the gradient part")
+    p.add_argument("--grad-duration", type=float, default=1.0, help="simulated s per gradient")
+    p.add_argument("--remat", default="step", help="checkpointing of the gradient: step,sample")
+    p.add_argument("--repeats", type=int, default=3, help="timed calls per figure (median)")
+    p.add_argument("--out", default=None, help="write the report here (markdown)")
+    p.set_defaults(func=_cmd_bench)
+
     p = sub.add_parser("mjcf", help="fit consistent inertias and write the MJCF model")
     p.add_argument("--out", default="mjcf/lwr4plus.xml")
     p.add_argument("--trocar", type=float, nargs=3, default=(0.5, 0.5, 0.0), metavar="X")
@@ -152,6 +186,7 @@ def main(argv=None) -> int:
     p.set_defaults(func=_cmd_consistent)
 
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)[1:]
     try:
         return args.func(args)
     except (ValueError, FileNotFoundError) as err:

@@ -59,7 +59,6 @@ class LoopState(NamedTuple):
     key: jax.Array
     t: jax.Array  # () s
     diverged: jax.Array  # () bool
-    mjx_data: Any = None
 
 
 class Trajectory(NamedTuple):
@@ -153,7 +152,7 @@ def _unmodelled_slope(sc: Scenario, qd):
     return sc.joint_damping + sc.coulomb * sech2 / COULOMB_SMOOTHING
 
 
-def _physics_model(models: Models, sc: Scenario, q, qd, tau, f_world, p_local, data):
+def _physics_model(models: Models, sc: Scenario, q, qd, tau, f_world, p_local):
     """Semi-implicit Euler substeps with rcm_jax's forward dynamics (the `model` backend).
 
     The unmodelled friction is integrated linearly-implicitly, `(B + h D) qdd = rhs` with D its
@@ -180,14 +179,16 @@ def _physics_model(models: Models, sc: Scenario, q, qd, tau, f_world, p_local, d
         return (q + h * qd, qd), None
 
     (q, qd), _ = jax.lax.scan(sub, (q, qd), None, length=sc.n_substeps)
-    return q, qd, data
+    return q, qd
 
 
-def _physics_mjx(models: Models, sc: Scenario, q, qd, tau, f_world, p_local, data):
+def _physics_mjx(models: Models, sc: Scenario, q, qd, tau, f_world, p_local):
     """`mjx.step` substeps on the MJCF (the `mjx` backend); force via xfrc_applied on link 7.
 
-    Unmodelled friction enters explicitly through qfrc_applied (unlike the `model` backend's
-    linearly-implicit step), so stiff Coulomb friction wants smaller substeps here.
+    Unmodelled friction is integrated linearly-implicitly, as in the `model` backend: its
+    damping D(qd) becomes the substep's `dof_damping`, which MuJoCo's Euler integrator treats
+    implicitly, `(M + h D) qacc = ...`, and qfrc_applied carries the friction torque plus D qd
+    (cancelling the passive -D qd MuJoCo adds). Explicit friction made gradients explode.
     """
     from mujoco import mjx
 
@@ -206,12 +207,18 @@ def _physics_mjx(models: Models, sc: Scenario, q, qd, tau, f_world, p_local, dat
             .at[body7]
             .set(jnp.concatenate([f_world, jnp.cross(p_app - com7, f_world)]))
         )
-        d = d.replace(ctrl=tau, qfrc_applied=_unmodelled(sc, d.qvel), xfrc_applied=xfrc)
-        return mjx.step(m, d), None
+        slope = _unmodelled_slope(sc, d.qvel)
+        d = d.replace(
+            ctrl=tau, qfrc_applied=_unmodelled(sc, d.qvel) + slope * d.qvel, xfrc_applied=xfrc
+        )
+        return mjx.step(m.replace(dof_damping=slope), d), None
 
-    data = data.replace(qpos=q, qvel=qd)
+    # mjx.Data (1364 numbers here) is rebuilt from (q, qd) every control step rather than
+    # carried: the constraint-free model keeps no other state between steps (no warm start, no
+    # activations), and a small carry is what rematerialised gradients store per step.
+    data = mjx.make_data(m).replace(qpos=q, qvel=qd)
     data, _ = jax.lax.scan(sub, data, None, length=sc.n_substeps)
-    return data.qpos, data.qvel, data
+    return data.qpos, data.qvel
 
 
 def mjx_model_for(sc: Scenario, base_model):
@@ -228,11 +235,6 @@ def mjx_model_for(sc: Scenario, base_model):
 def init_state(models: Models, sc: Scenario) -> LoopState:
     q0 = sc.q0
     zeros = jnp.zeros_like(q0)
-    data = None
-    if sc.backend == "mjx":
-        from mujoco import mjx
-
-        data = mjx.make_data(models.mjx_model).replace(qpos=q0, qvel=zeros)
     return LoopState(
         q=q0,
         qd=zeros,
@@ -245,7 +247,6 @@ def init_state(models: Models, sc: Scenario) -> LoopState:
         key=jax.random.PRNGKey(sc.seed),
         t=jnp.zeros((), q0.dtype),
         diverged=jnp.zeros((), bool),
-        mjx_data=data,
     )
 
 
@@ -276,7 +277,7 @@ def control_step(models: Models, sc: Scenario, s: LoopState):
     # --- environment and physics
     f_world, p_local, st_true = _external_force(sc, models.true, s.q, s.qd, s.lam, t)
     physics = _physics_mjx if sc.backend == "mjx" else _physics_model
-    q, qd, data = physics(models, sc, s.q, s.qd, tau, f_world, p_local, s.mjx_data)
+    q, qd = physics(models, sc, s.q, s.qd, tau, f_world, p_local)
     # --- observer on this period's measurement and torque, and force estimate
     obs = observer_update(nominal, sc.K_0, s.observer, q_meas, qd_meas, tau, dt, B=B, n=n)
     st_meas = _tool_state(nominal, q_meas, qd_meas, s.lam)
@@ -320,7 +321,6 @@ def control_step(models: Models, sc: Scenario, s: LoopState):
         key=key,
         t=t + dt,
         diverged=diverged,
-        mjx_data=data,
     )
     # --- log row (state at the start of this period, estimates of this period)
     T7 = st_true["frames"][7]
@@ -355,7 +355,7 @@ def control_step(models: Models, sc: Scenario, s: LoopState):
 
 
 def rollout(
-    models: Models, sc: Scenario, progress: bool = False, remat: bool = False
+    models: Models, sc: Scenario, progress: bool = False, remat: bool | str = False
 ) -> Trajectory:
     """Simulate `sc` with given models; the trajectory holds every `sc.log_every`-th step.
 
@@ -363,8 +363,12 @@ def rollout(
     bounded by the number of samples. Pure: jit it, vmap it, differentiate it. With `progress`,
     about 50 updates are sent to `rcm_jax.progress` through `jax.debug.callback`. With `remat`,
     each control step is wrapped in `jax.checkpoint`, so reverse-mode memory grows with the
-    horizon by one loop state per step instead of all the step's intermediates.
+    horizon by one loop state per step instead of all the step's intermediates (`remat=True`
+    or "step"). `remat="sample"` also checkpoints each logged sample (nested checkpointing):
+    memory then grows by one state per logged sample, for one more forward pass in the gradient.
     """
+    if remat not in (False, True, "step", "sample"):
+        raise ValueError(f"remat: expected False, True, 'step' or 'sample', got {remat!r}")
     if sc.n_steps % sc.log_every:
         raise ValueError(f"log_every ({sc.log_every}) must divide n_steps ({sc.n_steps})")
     state = init_state(models, sc)
@@ -382,10 +386,17 @@ def rollout(
     n_samples = sc.n_steps // sc.log_every
     every = max(1, n_samples // 50)
 
-    def sample(s, i):
+    def advance(s):
         s, row = step_fn(s)
         if sc.log_every > 1:
             s, _ = jax.lax.scan(unlogged, s, None, length=sc.log_every - 1)
+        return s, row
+
+    if remat == "sample":
+        advance = jax.checkpoint(advance)
+
+    def sample(s, i):
+        s, row = advance(s)
         if progress:
             jax.lax.cond(
                 (i % every == every - 1) | (i == n_samples - 1),

@@ -152,14 +152,19 @@ def loss_terms(traj: sim.Trajectory, sc: Scenario, params: ArmParams) -> LossTer
     return LossTerms(est, rcm, task, torque, limit, contact)
 
 
-def make_loss(params: ArmParams, weights: LossWeights, backend_batch: Scenario):
-    """loss(theta, batch) -> (scalar, LossTerms averaged over members); pure, jit-able."""
+def make_loss(
+    params: ArmParams, weights: LossWeights, backend_batch: Scenario, remat: bool | str = "step"
+):
+    """loss(theta, batch) -> (scalar, LossTerms averaged over members); pure, jit-able.
+
+    `remat` is passed to `sim.rollout` ("step": one loop state kept per control step; "sample":
+    one per logged sample, for one more forward pass)."""
     nominal, consistent, mjx_base = sim._inputs(backend_batch, params)
 
     def one(theta, sc):
         sc = apply_gains(theta, sc)
         models = sim.models_for(nominal, consistent, mjx_base, sc)
-        traj = sim.rollout(models, sc, remat=True)
+        traj = sim.rollout(models, sc, remat=remat)
         return loss_terms(traj, sc, nominal)
 
     def loss(theta, batch):

@@ -437,10 +437,12 @@ def test_estimation_error_grows_linearly_with_mass_mismatch(main):
 @pytest.fixture(scope="module")
 def short():
     """0.3 s from the thesis start q0 = 0 (the approach moves the arm ~0.15 rad) with a 2 Hz
-    force, on both backends."""
+    force and unmodelled friction (viscous and smoothed Coulomb, integrated linearly-implicitly
+    by both backends), on both backends."""
     cfg = {
         "timing": {"duration": 0.3, "settle_time": 0.0},
         "force": {"kind": "sine", "amplitude": 2.0, "frequency": 2.0, "t_on": 0.05},
+        "mismatch": {"coulomb": [0.3, 0.3, 0.2, 0.2, 0.1, 0.1, 0.05], "joint_damping": [0.5] * 7},
     }
     with jax.enable_x64(False):
         return {
@@ -458,8 +460,8 @@ def test_mjx_and_model_backends_agree(short):
     print(f"motion {motion:.3f} rad; |dq| {dq:.2e} rad, |dqd| {dqd:.2e} rad/s, |df_hat| {df:.2e} N")
     assert motion > 0.05
     assert not tr_mjx.diverged.any() and not tr_model.diverged.any()
-    # Same equations (same consistent inertias, semi-implicit Euler, zero joint damping so
-    # MuJoCo's implicit damping plays no part); different algorithms (MuJoCo's CRB/Cholesky and
+    # Same equations (same consistent inertias, semi-implicit Euler, friction's damping D(qd)
+    # implicit in both: MuJoCo's (M + h D) through dof_damping); different algorithms (MuJoCo's CRB/Cholesky and
     # kinematics vs rcm_jax's) round differently in float32: measured 2e-8 rad, 1e-6 rad/s and
     # 9e-4 N (the estimate starts near the singularity). The bounds leave 10-500x and stay far
     # below the motion and the force.

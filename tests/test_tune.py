@@ -10,9 +10,10 @@ CPU), so the file compiles exactly two gradient programs, each with its forward 
          and `LossWeights` in every tuning test, so its per-(weights, backend, dtype) cache and
          jit's own cache both hit.
 
+  MJX    `_x64_mjx_loss`: the mjx backend, 20 steps (x64), compiled once (~70 s) for both starts.
+
 log_every = 1 because log_every > 1 puts a second copy of the control step into the program (the
-unlogged inner scan), which measured ~35 % longer to compile. MJX gradients are left out: a 20-step
-mjx `value_and_grad` took 102 s to compile here (the limit set for it was 90 s).
+unlogged inner scan), which measured ~35 % longer to compile.
 """
 
 from __future__ import annotations
@@ -149,6 +150,58 @@ def test_gradient_matches_central_differences(start):
 @pytest.mark.slow
 def test_gradient_matches_central_differences_with_trocar_contact():
     _check_against_fd(_fd_scenario(Q_CONV, contact=True))
+
+
+@functools.cache
+def _x64_mjx_loss():
+    """The MJX backend's (value_and_grad, evaluate), compiled once: 20 steps (~70 s to compile
+    on a 2-core CPU, the reason the horizon is this short)."""
+    batch = sim.tile(_mjx_fd_scenario(Q_CONV), 1)
+    loss = tune.make_loss(lwr4plus(), tune.LossWeights(), batch)
+    return jax.jit(jax.value_and_grad(loss, has_aux=True)), jax.jit(loss)
+
+
+def _mjx_fd_scenario(q0):
+    """20 ms on the `mjx` backend (constraint-free MJCF) with unmodelled Coulomb friction, so
+    the gradient also passes through MuJoCo's implicit damping of the friction."""
+    return make_scenario(
+        {
+            "task": {"q0": q0},
+            "timing": {"duration": 0.02, "log_every": 1, "settle_time": 0.0},
+            "force": {
+                "kind": "sine",
+                "amplitude": 2.0,
+                "frequency": 5.0,
+                "t_on": 0.0,
+                "direction": [0.6, 0.8, 0.0],
+            },
+            "observer": {"K_0": [80.0] * 7},
+            "reaction": {"mode": "admittance", "K_react": 0.005},
+            "mismatch": {"coulomb": [0.2] * 7},
+            "control": {"clamp": 2.0},
+            "sim": {"backend": "mjx"},
+        }
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("q0", [Q_CONV, Q_SINGULAR], ids=["converged", "singular"])
+def test_mjx_gradient_matches_central_differences(q0):
+    """jax.value_and_grad through mjx.step (x64) agrees with central differences in every tuned
+    gain: measured 1.6e-5 relative (worst block) from the converged pose."""
+    value_and_grad, evaluate = _x64_mjx_loss()
+    sc = _mjx_fd_scenario(q0)
+    batch = sim.tile(sc, 1)
+    theta = tune.init(sc, FD_NAMES)
+    (value, _), grad = value_and_grad(theta, batch)
+    assert np.isfinite(float(value))
+    fd = _fd_gradient(evaluate, theta, batch)
+    for name in FD_NAMES:
+        scale = float(np.max(np.abs(fd[name])))
+        assert scale > 0, name  # the gain reaches the loss within 20 steps
+        np.testing.assert_allclose(
+            np.asarray(grad[name]), fd[name], rtol=1e-3, atol=1e-4 * scale, err_msg=name
+        )
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,235 @@
+"""`rcm-jax bench`: throughputs measured side by side in one process on one host.
+
+Every figure is the median of `repeats` timed calls after one untimed call (compile apart, and
+reported as such), with its batch size, dtype and device. Parts:
+
+  rollout   closed-loop thesis scenario (breathing force, observer) in env-steps/s, both backends
+  grad      value-and-gradient of the tuning loss through the same rollout: env-steps/s, compile
+            time and memory (XLA's buffer assignment for the program, and the device's peak)
+  kernels   batched rnea / mass_matrix / Jacobians / control and observer step, against
+            Pinocchio and MuJoCo C on all cores of this host (`rcm_jax.bench_ref`)
+  reference the same closed loop with MuJoCo C physics and NumPy control/observer, one thread per
+            core, checked against rcm_jax's trajectory before it is timed
+  compile   time to the first result of the demo rollout
+
+An env-step is one member advanced by one control period (1 ms), whatever the substeps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import platform
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Q_CONV = [-1.7549582, -2.0145941, 1.395171, -1.1897038, -0.80003202, -1.1183525, 0.0]
+
+
+def thesis_members(n: int, duration: float, backend: str, seed: int = 0, log_every: int = 10):
+    """n members of the thesis scenario at the converged RCM pose, each with its own breathing-
+    rate sine force (0.1-2 Hz, 0.5-3 N, horizontal direction) and observer gain K_0 (2-100 /s)."""
+    from rcm_jax import sim
+    from rcm_jax.scenario import make_scenario
+
+    sc = make_scenario(
+        {
+            "task": {"q0": Q_CONV},
+            "force": {"kind": "sine", "amplitude": 1.0, "frequency": 0.25, "t_on": 0.1},
+            "timing": {"duration": duration, "log_every": log_every, "settle_time": 0.1},
+            "sim": {"backend": backend},
+        }
+    )
+    rng = np.random.default_rng(seed)
+    hz = rng.uniform(0.1, 2.0, n)
+    amp = rng.uniform(0.5, 3.0, n)
+    ang = rng.uniform(0, 2 * np.pi, n)
+    u = np.stack([np.cos(ang), np.sin(ang), np.zeros(n)], 1)
+    k0 = np.exp(rng.uniform(np.log(2.0), np.log(100.0), n))
+    batch = sim.tile(sc, n)
+    force = dataclasses.replace(
+        batch.force,
+        sine_amp=jnp.asarray(amp[:, None] * u, batch.force.sine_amp.dtype),
+        sine_hz=jnp.asarray(hz, batch.force.sine_hz.dtype),
+    )
+    return batch.replace(
+        force=force, K_0=jnp.asarray(np.repeat(k0[:, None], 7, 1), batch.K_0.dtype)
+    )
+
+
+def timed(fn, *args, repeats: int = 3):
+    """(first call s, median of `repeats` further calls s, last result)."""
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return first, statistics.median(times), out
+
+
+def device_line() -> str:
+    d = jax.devices()[0]
+    return (
+        f"{len(jax.devices())} x {d.device_kind} ({jax.default_backend()}), host "
+        f"{platform.machine()} with {_cpu_count()} CPU cores, JAX {jax.__version__}"
+    )
+
+
+def _cpu_count() -> int:
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def _peak_bytes() -> int | None:
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
+def _program_bytes(compiled) -> int | None:
+    """Bytes XLA assigned to the program: arguments + outputs + temporaries (no aliasing)."""
+    try:
+        ma = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return None
+    if ma is None:
+        return None
+    return int(
+        ma.argument_size_in_bytes
+        + ma.output_size_in_bytes
+        + ma.temp_size_in_bytes
+        - ma.alias_size_in_bytes
+    )
+
+
+def rollout_throughput(backend: str, n: int, duration: float, repeats: int = 3) -> dict:
+    from rcm_jax import sim
+
+    batch = thesis_members(n, duration, backend)
+    first, run, traj = timed(sim.simulate_batch, batch, repeats=repeats)
+    steps = batch.n_steps
+    return dict(
+        part="rollout",
+        backend=backend,
+        batch=n,
+        steps=steps,
+        dtype=str(batch.K_0.dtype),
+        compile_s=first - run,
+        run_s=run,
+        env_steps_per_s=n * steps / run,
+        diverged=int(np.sum(np.asarray(traj.diverged[:, -1]))),
+    )
+
+
+def gradient_throughput(
+    backend: str, n: int, duration: float, repeats: int = 2, remat: str = "step"
+) -> dict:
+    """value_and_grad of the default tuning loss over n thesis members (K_rcm, K_t, K_0)."""
+    from rcm_jax import tune
+    from rcm_jax.params import lwr4plus
+
+    batch = thesis_members(n, duration, backend)
+    loss = tune.make_loss(lwr4plus(), tune.LossWeights(), batch, remat=remat)
+    theta = tune.init(jax.tree_util.tree_map(lambda x: x[0], batch), ("K_rcm", "K_t", "K_0"))
+    t0 = time.perf_counter()
+    compiled = jax.jit(jax.value_and_grad(loss, has_aux=True)).lower(theta, batch).compile()
+    compile_s = time.perf_counter() - t0
+    program = _program_bytes(compiled)
+    _, run, ((value, _), grad) = timed(compiled, theta, batch, repeats=repeats)
+    finite = bool(np.isfinite(float(value))) and all(
+        bool(np.all(np.isfinite(np.asarray(g)))) for g in grad.values()
+    )
+    return dict(
+        part="grad",
+        backend=backend,
+        batch=n,
+        steps=batch.n_steps,
+        dtype=str(batch.K_0.dtype),
+        remat=remat,
+        compile_s=compile_s,
+        run_s=run,
+        env_steps_per_s=n * batch.n_steps / run,
+        program_GB=None if program is None else program / 1e9,
+        device_peak_GB=None if _peak_bytes() is None else _peak_bytes() / 1e9,
+        finite=finite,
+    )
+
+
+def format_table(rows: list[dict]) -> list[str]:
+    if not rows:
+        return []
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+
+    def fmt(v):
+        if v is None:
+            return "-"
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return str(v)
+
+    return [
+        "| " + " | ".join(keys) + " |",
+        "|" + "---|" * len(keys),
+        *("| " + " | ".join(fmt(r.get(k)) for k in keys) + " |" for r in rows),
+    ]
+
+
+PARTS = ("rollout", "grad", "kernels", "reference", "compile")
+
+
+def _ints(text: str, name: str) -> list[int]:
+    try:
+        vals = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{name}: expected comma-separated integers, got {text!r}") from None
+    if not vals or min(vals) < 1:
+        raise ValueError(f"{name}: expected positive integers, got {text!r}")
+    return vals
+
+
+def run_bench(args, log=print) -> list[str]:
+    """Run the requested parts; returns the report's lines (also printed as rows arrive)."""
+    parts = [p for p in args.parts.split(",") if p]
+    for p in parts:
+        if p not in PARTS:
+            raise ValueError(f"--parts: unknown {p!r}; expected from {list(PARTS)}")
+    backends = [b for b in args.backends.split(",") if b]
+    for b in backends:
+        if b not in ("model", "mjx"):
+            raise ValueError(f"--backends: unknown {b!r}; expected model, mjx")
+    lines = [
+        f"Device: {device_line()}; float32 unless marked.",
+        "",
+    ]
+    sections: dict[str, list[dict]] = {}
+
+    def add(section, row):
+        sections.setdefault(section, []).append(row)
+        log(f"{section}: " + ", ".join(f"{k}={v}" for k, v in row.items()))
+
+    if "rollout" in parts:
+        for b in backends:
+            for n in _ints(args.sizes if b == "model" else args.mjx_sizes, "--sizes"):
+                add("rollout", rollout_throughput(b, n, args.duration, args.repeats))
+    if "grad" in parts:
+        for b in backends:
+            for n in _ints(args.grad_sizes, "--grad-sizes"):
+                for remat in args.remat.split(","):
+                    add(
+                        "grad",
+                        gradient_throughput(
+                            b, n, args.grad_duration, max(1, args.repeats - 1), remat
+                        ),
+                    )
+    for name, rows in sections.items():
+        lines += [f"## {name}", "", *format_table(rows), ""]
+    return lines
