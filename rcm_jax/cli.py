@@ -1,5 +1,5 @@
-"""Command line: `rcm-jax demo | reproduce | simulate | kinematic | tune | bench | mjcf |
-consistent`."""
+"""Command line: `rcm-jax demo | reproduce | simulate | kinematic | tune | sweep | plot | bench |
+mjcf | consistent`."""
 
 from __future__ import annotations
 
@@ -59,6 +59,27 @@ def _cmd_simulate(args) -> int:
     for k, v in metrics.items():
         print(f"{k:28s} {v}")
     print(f"wrote {out}/trajectory.npz and metrics.json")
+    return 0
+
+
+def _cmd_sweep(args) -> int:
+    from rcm_jax.sweep import load_sweep, run_sweep
+
+    sweep = load_sweep(args.file)
+    result = run_sweep(sweep, out=args.out, chunk=args.chunk, max_chunks=args.max_chunks)
+    if not result["complete"]:
+        return 1
+    if not args.no_plot:
+        from rcm_jax.plots_sweep import plot_store
+
+        plot_store(result["out"])
+    return 0
+
+
+def _cmd_plot(args) -> int:
+    from rcm_jax.plots_sweep import plot_store
+
+    plot_store(args.dir)
     return 0
 
 
@@ -163,6 +184,18 @@ def main(argv=None) -> int:
     p.add_argument("file", help="tuning file, e.g. sweeps/tune_default.toml")
     p.add_argument("--out", default="results/tuning")
     p.set_defaults(func=_cmd_tune)
+
+    p = sub.add_parser("sweep", help="run (or resume) a parameter sweep file into a result store")
+    p.add_argument("file", help="sweep file, e.g. sweeps/observer_bandwidth.toml")
+    p.add_argument("--out", default=None, help="result directory (default results/<name>)")
+    p.add_argument("--chunk", type=int, default=None, help="members per compiled call")
+    p.add_argument("--max-chunks", type=int, default=None, help="stop after this many chunks")
+    p.add_argument("--no-plot", action="store_true", help="skip the figures at the end")
+    p.set_defaults(func=_cmd_sweep)
+
+    p = sub.add_parser("plot", help="redraw a sweep's figures from its result store")
+    p.add_argument("dir", help="result directory of a sweep, e.g. results/observer_bandwidth")
+    p.set_defaults(func=_cmd_plot)
 
     p = sub.add_parser("bench", help="throughputs side by side (see rcm_jax.bench)")
     p.add_argument("--parts", default="rollout,grad,kernels,reference,compile")
