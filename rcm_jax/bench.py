@@ -164,6 +164,124 @@ def gradient_throughput(
     )
 
 
+KERNELS = ("rnea", "crba", "mass_matrix_ne", "jacobians", "control_step", "observer_step")
+
+
+def _kernel_fns(params):
+    """{name: f(q, qd, qdd) for one arm}: the batched kernels of the comparison."""
+    from rcm_jax import dynamics, kinematics, observer, rcm
+    from rcm_jax.scenario import make_scenario
+
+    sc = make_scenario({"task": {"q0": Q_CONV}}, dtype=params.mass.dtype)
+    target = rcm.RCMTarget(
+        kinematics.world_to_base(params, sc.trocar_world), sc.lambda0, sc.gamma_d, sc.psi_d_world
+    )
+    K0 = sc.K_0
+
+    def control_step(q, qd, qdd):
+        xdot, _ = rcm.rcm_control(params, sc.gains, q, sc.lambda0, target, sc.options)
+        return xdot
+
+    def observer_step(q, qd, qdd):
+        st = observer.ObserverState(jnp.zeros_like(q), jnp.zeros_like(q))
+        new = observer.observer_update(params, K0, st, q, qd, qdd, 1e-3)
+        _, _, J6, J7 = kinematics.p6_p7_jacobians(params, q)
+        return observer.force_from_residual(J6 + sc.lambda0 * (J7 - J6), new.r)
+
+    return {
+        "rnea": lambda q, qd, qdd: dynamics.rnea(params, q, qd, qdd),
+        "crba": lambda q, qd, qdd: dynamics.crba(params, q),
+        "mass_matrix_ne": lambda q, qd, qdd: dynamics.mass_matrix_ne(params, q),
+        "jacobians": lambda q, qd, qdd: kinematics.p6_p7_jacobians(params, q)[2:],
+        "control_step": control_step,
+        "observer_step": observer_step,
+    }
+
+
+def random_states(n: int, seed: int = 0):
+    """(q, qd, qdd) float64 NumPy batches within the joint limits."""
+    from rcm_jax.params import lwr4plus
+
+    rng = np.random.default_rng(seed)
+    p = lwr4plus()
+    lo, hi = np.asarray(p.q_min, np.float64), np.asarray(p.q_max, np.float64)
+    q = rng.uniform(lo, hi, (n, 7))
+    return q, rng.uniform(-1, 1, (n, 7)), rng.uniform(-2, 2, (n, 7))
+
+
+def kernel_throughput(kernel: str, n: int, x64: bool = True, repeats: int = 5) -> dict:
+    """rcm_jax's `kernel` vmapped over n states, jitted; calls (arm evaluations) per second."""
+    from rcm_jax.params import lwr4plus
+
+    with jax.enable_x64(x64):
+        dtype = jnp.float64 if x64 else jnp.float32
+        params = lwr4plus()  # in the default dtype of the context
+        fn = jax.jit(jax.vmap(_kernel_fns(params)[kernel]))
+        q, qd, qdd = (jnp.asarray(x, dtype) for x in random_states(n))
+        first, run, _ = timed(fn, q, qd, qdd, repeats=repeats)
+    return dict(
+        part="kernels",
+        kernel=kernel,
+        impl="rcm_jax (jit+vmap)",
+        batch=n,
+        dtype=str(jnp.dtype(dtype)),
+        threads="XLA",
+        compile_s=first - run,
+        run_s=run,
+        calls_per_s=n / run,
+    )
+
+
+_COMPILE_SNIPPET = """
+import time, jax
+t0 = time.perf_counter()
+{body}
+print("FIRST_RESULT_S", time.perf_counter() - t0)
+"""
+_COMPILE_BODIES = {
+    "demo kinematic rollout (first figure of make demo)": (
+        "from rcm_jax import experiments as e\n"
+        "p = e.lwr4plus(); sc = e.thesis_kinematic_scenario(p, e.thesis_scenario_table(), "
+        "K_range=5.0)\n"
+        "jax.block_until_ready(e._simulate(p, sc.gains, sc.q0, sc.lam0, sc.schedule, sc.dt, "
+        "sc.n_steps, 1, e.ControlOptions(), True))"
+    ),
+    "demo closed-loop rollout (model backend, 10 s)": (
+        "from rcm_jax import sim\nfrom rcm_jax.scenario import make_scenario\n"
+        "sc = make_scenario({'force': {'kind': 'sine', 'amplitude': 2.0}, 'timing': "
+        "{'duration': 10.0}})\njax.block_until_ready(sim.simulate(sc))"
+    ),
+}
+
+
+def time_to_first_result() -> list[dict]:
+    """Wall time from a fresh interpreter (imports excluded) to the first demo rollout's result:
+    tracing + compilation + run, each in its own subprocess so no cache helps."""
+    import os
+    import subprocess
+    import sys
+
+    rows = []
+    for name, body in _COMPILE_BODIES.items():
+        code = _COMPILE_SNIPPET.format(body=body)
+        env = dict(os.environ)
+        out = subprocess.run(
+            [sys.executable, "-c", "import rcm_jax, jax.numpy\n" + code],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=900,
+        )
+        value = None
+        for line in out.stdout.splitlines():
+            if line.startswith("FIRST_RESULT_S"):
+                value = float(line.split()[1])
+        if value is None:
+            raise RuntimeError(f"bench compile: {name} failed:\n{out.stderr[-2000:]}")
+        rows.append(dict(part="compile", rollout=name, first_result_s=value))
+    return rows
+
+
 def format_table(rows: list[dict]) -> list[str]:
     if not rows:
         return []
@@ -230,6 +348,24 @@ def run_bench(args, log=print) -> list[str]:
                             b, n, args.grad_duration, max(1, args.repeats - 1), remat
                         ),
                     )
+    if "kernels" in parts:
+        from rcm_jax import bench_ref
+
+        threads = _cpu_count()
+        for n in _ints(args.kernel_sizes, "--kernel-sizes"):
+            for k in KERNELS:
+                for x64 in (True, False):
+                    add("kernels", kernel_throughput(k, n, x64, args.repeats))
+            for row in bench_ref.kernel_reference_rows(n, threads, args.repeats):
+                add("kernels", row)
+    if "reference" in parts:
+        from rcm_jax import bench_ref
+
+        for n in _ints(args.ref_sizes, "--ref-sizes"):
+            add("reference", bench_ref.reference_throughput(n, args.duration, _cpu_count()))
+    if "compile" in parts:
+        for row in time_to_first_result():
+            add("compile", row)
     for name, rows in sections.items():
         lines += [f"## {name}", "", *format_table(rows), ""]
     return lines

@@ -206,6 +206,8 @@ def main(argv=None) -> int:
     p.add_argument("--grad-sizes", default="64", help="batch sizes of the gradient part")
     p.add_argument("--grad-duration", type=float, default=1.0, help="simulated s per gradient")
     p.add_argument("--remat", default="step", help="checkpointing of the gradient: step,sample")
+    p.add_argument("--kernel-sizes", default="1024", help="batch sizes of the kernel part")
+    p.add_argument("--ref-sizes", default="64", help="members of the CPU reference loop")
     p.add_argument("--repeats", type=int, default=3, help="timed calls per figure (median)")
     p.add_argument("--out", default=None, help="write the report here (markdown)")
     p.set_defaults(func=_cmd_bench)

@@ -63,7 +63,12 @@ class ForceProfile:
 
     @property
     def amplitude(self) -> jax.Array:
-        """() N, a scale of the profile: largest possible |f| component bound."""
+        """() N, the scale of the profile: a bound on |f(t)|, reached by a single-direction
+        profile (a 2 N sine along any unit direction has amplitude 2 N).
+
+        The norm of the summed component magnitudes, |f_i| <= sum_k |a_k,i|, not the largest
+        single component: that made an oblique 2 N force (direction [0.6, 0.8, 0]) count as
+        1.6 N and inflated every relative error by 1.25."""
         peak = (
             jnp.abs(self.constant)
             + jnp.abs(self.square_amp)
@@ -71,7 +76,7 @@ class ForceProfile:
             + jnp.abs(self.sine2_amp)
             + jnp.abs(self.ramp_rate) * self.ramp_duration
         )
-        return jnp.max(peak)
+        return jnp.sqrt(jnp.sum(peak**2))
 
 
 def force_at(profile: ForceProfile, t) -> jax.Array:

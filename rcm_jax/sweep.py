@@ -53,8 +53,6 @@ import itertools
 import json
 import math
 import os
-import platform
-import subprocess
 import sys
 import time
 import tomllib
@@ -67,7 +65,7 @@ import numpy as np
 
 from rcm_jax import metrics as _metrics
 from rcm_jax import progress as _progress
-from rcm_jax import sim
+from rcm_jax import provenance, sim
 from rcm_jax.scenario import _SCHEMA, scenario_from_config, validate
 
 # fields that change the compiled program: one value per sweep
@@ -328,7 +326,7 @@ def load_sweep(path: str | Path | None = None, text: str | None = None, name=Non
     # every member's scenario is checked now, before anything runs
     for i, point in enumerate(points(sweep)):
         try:
-            validate(_member_config(base, point), f"member {i}")
+            validate(_member_config(base, point), "scenario")
         except ValueError as err:
             shown = ", ".join(f"{k} = {v!r}" for k, v in point.items())
             raise ValueError(f"{source}: member {i} ({shown}): {err}") from None
@@ -431,13 +429,14 @@ def _per_member_bytes(base: dict) -> float:
 
 
 def default_chunk(sweep: Sweep, n_devices: int) -> int:
+    """Members per chunk: sweep.chunk when given, else what fits sweep.memory_mb (a multiple
+    of the device count). Chunks are padded to a multiple of the device count when run, so an
+    explicit chunk size (and the store) does not depend on the devices."""
     if sweep.chunk:
-        c = sweep.chunk
-    else:
-        c = int(sweep.memory_mb * 1e6 / _per_member_bytes(sweep.base))
-        c = max(1, min(c, 4096 * n_devices))
-    c = min(c, sweep.n_members)
-    return int(math.ceil(c / n_devices) * n_devices)
+        return min(sweep.chunk, sweep.n_members)
+    c = int(sweep.memory_mb * 1e6 / _per_member_bytes(sweep.base))
+    c = max(n_devices, min(c, 4096 * n_devices)) // n_devices * n_devices
+    return min(c, sweep.n_members)
 
 
 def _chunk_program(nominal, consistent, mjx_base, batch, trace_idx, traces, q_min, q_max):
@@ -480,32 +479,6 @@ def _gather(tree):
             np.asarray, multihost_utils.process_allgather(tree, tiled=True)
         )
     return jax.tree_util.tree_map(np.asarray, tree)
-
-
-def _git_revision() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
-def _versions() -> dict:
-    from importlib import metadata
-
-    out = {"python": platform.python_version()}
-    for pkg in ("rcm_jax", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
 
 
 def _atomic_write(path: Path, data: bytes):
@@ -598,6 +571,12 @@ def run_sweep(
                 f"{out}: holds results of a different sweep file (hash {meta.get('sweep_hash')}, "
                 f"this file {sweep.digest}); use another --out or remove the directory"
             )
+        if meta.get("code_hash") != provenance.code_digest():
+            raise ValueError(
+                f"{out}: was computed by other rcm_jax code (code hash {meta.get('code_hash')}, "
+                f"this code {provenance.code_digest()}); resuming would mix results of two "
+                "versions: use another --out or remove the directory"
+            )
         size = int(meta["chunk"])
         if chunk is not None and chunk != size:
             raise ValueError(f"{out}: was run with chunk = {size}; resume with the same chunk")
@@ -616,6 +595,7 @@ def run_sweep(
         meta = dict(
             sweep=sweep.name,
             sweep_hash=sweep.digest,
+            code_hash=provenance.code_digest(),
             seed=sweep.seed,
             n_members=n,
             chunk=size,
@@ -639,12 +619,22 @@ def run_sweep(
         device=f"{jax.device_count()} x {jax.devices()[0].device_kind} ({jax.default_backend()})",
         devices_used=n_dev,
         processes=jax.process_count(),
-        git_revision=_git_revision(),
-        versions=_versions(),
+        git_revision=provenance.git_revision(),
+        versions=provenance.versions(),
         chunks_done=0,
         wall_s=0.0,
     )
     meta["runs"].append(run)
+    if primary:  # the chunk size is on disk before any chunk is: a resume reads the same one
+        _atomic_write(meta_path, (json.dumps(meta, indent=2) + "\n").encode())
+    for ci in sorted(done):
+        with np.load(chunk_dir / f"chunk_{ci:05d}.npz") as z:
+            want = np.arange(ci * size, min(n, (ci + 1) * size))
+            if not np.array_equal(z["index"], want):
+                raise ValueError(
+                    f"{chunk_dir}/chunk_{ci:05d}.npz holds members {z['index'].tolist()}, "
+                    f"expected {want.tolist()}; the store is inconsistent, remove it"
+                )
     sharding = _mesh_sharding(n_dev) if n_dev > 1 else None
     bar = Progress(sweep.name, n_chunks, len(done), size, n_steps, stream=stream)
     todo = [i for i in range(n_chunks) if i not in done]

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rcm_jax import sim
+from rcm_jax import provenance, sim
 from rcm_jax.metrics import batch_metrics
 from rcm_jax.params import lwr4plus
 from rcm_jax.scenario import _check_value, make_scenario, validate
@@ -261,6 +261,7 @@ def run_tuning(
         bad_evals=0,
         wall_s=0.0,
         hash=cfg.source_hash,
+        code_hash=provenance.code_digest(),
     )
     ckpt = Path(checkpoint) if checkpoint else None
     if ckpt and ckpt.exists():
@@ -268,6 +269,12 @@ def run_tuning(
             saved = pickle.load(fh)
         if saved["hash"] != cfg.source_hash:
             raise ValueError(f"{ckpt}: checkpoint belongs to another tuning file; remove it")
+        if saved.get("code_hash") != provenance.code_digest():
+            raise ValueError(
+                f"{ckpt}: checkpoint was written by other rcm_jax code (code hash "
+                f"{saved.get('code_hash')}, this code {provenance.code_digest()}); resuming "
+                "would mix two versions of the loss: remove it to start again"
+            )
         treedef = jax.tree_util.tree_structure(state["opt"])
         saved["opt"] = jax.tree_util.tree_unflatten(
             treedef, [jnp.asarray(x) for x in jax.tree_util.tree_leaves(saved["opt"])]

@@ -76,21 +76,26 @@ def test_ramp_saturates_at_rate_times_duration():
 
 
 @pytest.mark.parametrize(
-    "build, amplitude",
+    "build, amplitude, reached",
     [
-        (lambda: profiles.constant(3.0, "x"), 3.0),
-        (lambda: profiles.sine(2.0, 0.25, "y"), 2.0),
-        (lambda: profiles.breathing_heartbeat(2.0, 0.25, 0.5, 1.2, "x"), 2.5),
-        (lambda: profiles.square(1.5, 0.5, "z"), 1.5),
-        (profiles.no_force, 0.0),
+        (lambda: profiles.constant(3.0, "x"), 3.0, True),
+        (lambda: profiles.sine(2.0, 0.25, "y"), 2.0, True),
+        # two sines: 2.5 N bounds |f| but the peaks never coincide exactly
+        (lambda: profiles.breathing_heartbeat(2.0, 0.25, 0.5, 1.2, "x"), 2.5, False),
+        (lambda: profiles.square(1.5, 0.5, "z"), 1.5, True),
+        (lambda: profiles.sine(2.0, 0.25, [0.6, 0.8, 0.0]), 2.0, True),  # oblique: |f| <= 2 N
+        (profiles.no_force, 0.0, True),
     ],
 )
-def test_amplitude_bounds_the_force(build, amplitude):
+def test_amplitude_bounds_the_force(build, amplitude, reached):
     profile = build()
     assert float(profile.amplitude) == pytest.approx(amplitude)
     t = np.linspace(0, 10, 2001)
     f = jax.vmap(lambda s: profiles.force_at(profile, s))(jnp.asarray(t))
-    assert np.abs(np.asarray(f)).max() <= amplitude + 1e-12
+    norm = np.linalg.norm(np.asarray(f), axis=-1)
+    assert norm.max() <= amplitude + 1e-12
+    if reached:  # sampled every 5 ms: within 0.1 % of the peak
+        assert norm.max() >= 0.999 * amplitude
 
 
 def test_profiles_vmap_over_a_batch_of_profiles_and_times():

@@ -389,6 +389,16 @@ def test_checkpoint_of_another_config_is_refused(tmp_path):
     other = tune_run.load_tune_config(_tune_doc(learning_rate=0.1))
     with pytest.raises(ValueError, match="another tuning file"):
         tune_run.run_tuning(other, checkpoint=ckpt, log=_quiet)
+    # a checkpoint written by other rcm_jax code is refused too (its loss may differ)
+    import pickle
+
+    with open(ckpt, "rb") as fh:
+        saved = pickle.load(fh)
+    saved["code_hash"] = "0" * 16
+    with open(ckpt, "wb") as fh:
+        pickle.dump(saved, fh)
+    with pytest.raises(ValueError, match="other rcm_jax code"):
+        tune_run.run_tuning(tune_run.load_tune_config(_tune_doc()), checkpoint=ckpt, log=_quiet)
 
 
 @pytest.mark.slow
