@@ -8,8 +8,8 @@ reported as such), with its batch size, dtype and device. Parts:
             time and memory (XLA's buffer assignment for the program, and the device's peak)
   kernels   batched rnea / mass_matrix / Jacobians / control and observer step, against
             Pinocchio and MuJoCo C on all cores of this host (`rcm_jax.bench_ref`)
-  reference the same closed loop with MuJoCo C physics and NumPy control/observer, one thread per
-            core, checked against rcm_jax's trajectory before it is timed
+  reference the same closed loop with MuJoCo C physics and NumPy control/observer, one process
+            per core, checked against rcm_jax's trajectory before it is timed
   compile   time to the first result of the demo rollout
 
 An env-step is one member advanced by one control period (1 ms), whatever the substeps.
@@ -356,13 +356,18 @@ def run_bench(args, log=print) -> list[str]:
             for k in KERNELS:
                 for x64 in (True, False):
                     add("kernels", kernel_throughput(k, n, x64, args.repeats))
-            for row in bench_ref.kernel_reference_rows(n, threads, args.repeats):
+            for row in bench_ref.kernel_references(n, threads, args.repeats):
                 add("kernels", row)
     if "reference" in parts:
         from rcm_jax import bench_ref
 
         for n in _ints(args.ref_sizes, "--ref-sizes"):
-            add("reference", bench_ref.reference_throughput(n, args.duration, _cpu_count()))
+            add(
+                "reference",
+                bench_ref.reference_throughput(
+                    n, args.duration, _cpu_count(), repeats=max(1, args.repeats - 1), check=True
+                ),
+            )
     if "compile" in parts:
         for row in time_to_first_result():
             add("compile", row)

@@ -57,7 +57,8 @@ class LoopState(NamedTuple):
     trocar_ref: jax.Array  # (3,) m world, the reference that reaction moves
     q_meas_prev: jax.Array  # (7,) rad, for velocity by differences
     key: jax.Array
-    t: jax.Array  # () s
+    t: jax.Array  # () s, = k dt
+    k: jax.Array  # () int32 control steps taken (t from it: summing dt drifts in float32)
     diverged: jax.Array  # () bool
 
 
@@ -211,7 +212,8 @@ def _physics_mjx(models: Models, sc: Scenario, q, qd, tau, f_world, p_local):
         d = d.replace(
             ctrl=tau, qfrc_applied=_unmodelled(sc, d.qvel) + slope * d.qvel, xfrc_applied=xfrc
         )
-        return mjx.step(m.replace(dof_damping=slope), d), None
+        # the MJCF's own joint damping stays (MuJoCo applies it, passive and implicit)
+        return mjx.step(m.replace(dof_damping=m.dof_damping + slope), d), None
 
     # mjx.Data (1364 numbers here) is rebuilt from (q, qd) every control step rather than
     # carried: the constraint-free model keeps no other state between steps (no warm start, no
@@ -246,6 +248,7 @@ def init_state(models: Models, sc: Scenario) -> LoopState:
         q_meas_prev=q0,
         key=jax.random.PRNGKey(sc.seed),
         t=jnp.zeros((), q0.dtype),
+        k=jnp.zeros((), jnp.int32),
         diverged=jnp.zeros((), bool),
     )
 
@@ -319,7 +322,8 @@ def control_step(models: Models, sc: Scenario, s: LoopState):
         trocar_ref=trocar_ref,
         q_meas_prev=q_meas,
         key=key,
-        t=t + dt,
+        t=(s.k + 1).astype(t.dtype) * dt,
+        k=s.k + 1,
         diverged=diverged,
     )
     # --- log row (state at the start of this period, estimates of this period)
@@ -441,10 +445,15 @@ _run_jit = jax.jit(_run, static_argnums=4)
 _run_batch_jit = jax.jit(jax.vmap(_run, in_axes=(None, None, None, 0, None)), static_argnums=4)
 
 
-def _inputs(sc: Scenario, params: ArmParams | None):
+@functools.lru_cache(maxsize=4)
+def _default_params(dtype_name: str) -> ArmParams:
     from rcm_jax.params import lwr4plus
 
-    nominal = lwr4plus() if params is None else params
+    return lwr4plus()
+
+
+def _inputs(sc: Scenario, params: ArmParams | None):
+    nominal = _default_params(str(jnp.zeros(()).dtype)) if params is None else params
     consistent = _consistent(str(nominal.mass.dtype))
     mjx_base = base_mjx_model() if sc.backend == "mjx" else None
     return nominal, consistent, mjx_base
