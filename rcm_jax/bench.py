@@ -131,9 +131,17 @@ def rollout_throughput(backend: str, n: int, duration: float, repeats: int = 3) 
 
 
 def gradient_throughput(
-    backend: str, n: int, duration: float, repeats: int = 2, remat: str = "step"
+    backend: str,
+    n: int,
+    duration: float,
+    repeats: int = 2,
+    remat: str = "step",
+    run: bool = True,
 ) -> dict:
-    """value_and_grad of the default tuning loss over n thesis members (K_rcm, K_t, K_0)."""
+    """value_and_grad of the default tuning loss over n thesis members (K_rcm, K_t, K_0).
+
+    With run=False the program is only compiled: its memory is XLA's buffer assignment
+    (arguments + outputs + temporaries), exact for this backend without running it."""
     from rcm_jax import tune
     from rcm_jax.params import lwr4plus
 
@@ -144,6 +152,17 @@ def gradient_throughput(
     compiled = jax.jit(jax.value_and_grad(loss, has_aux=True)).lower(theta, batch).compile()
     compile_s = time.perf_counter() - t0
     program = _program_bytes(compiled)
+    if not run:
+        return dict(
+            part="memory",
+            backend=backend,
+            batch=n,
+            steps=batch.n_steps,
+            dtype=str(batch.K_0.dtype),
+            remat=remat,
+            compile_s=compile_s,
+            program_GB=None if program is None else program / 1e9,
+        )
     _, run, ((value, _), grad) = timed(compiled, theta, batch, repeats=repeats)
     finite = bool(np.isfinite(float(value))) and all(
         bool(np.all(np.isfinite(np.asarray(g)))) for g in grad.values()
@@ -164,7 +183,15 @@ def gradient_throughput(
     )
 
 
-KERNELS = ("rnea", "crba", "mass_matrix_ne", "jacobians", "control_step", "observer_step")
+# name of the function in `_kernel_fns`: (kernel, what rcm_jax computes)
+KERNELS = {
+    "rnea": ("rnea", "RNEA"),
+    "crba": ("mass_matrix", "CRBA"),
+    "mass_matrix_ne": ("mass_matrix", "7 Newton-Euler columns"),
+    "jacobians": ("jacobian", "P6/P7 Jacobians"),
+    "control_step": ("control_step", "RCM law eq. 3.10"),
+    "observer_step": ("observer_step", "observer + force estimate"),
+}
 
 
 def _kernel_fns(params):
@@ -219,10 +246,11 @@ def kernel_throughput(kernel: str, n: int, x64: bool = True, repeats: int = 5) -
         fn = jax.jit(jax.vmap(_kernel_fns(params)[kernel]))
         q, qd, qdd = (jnp.asarray(x, dtype) for x in random_states(n))
         first, run, _ = timed(fn, q, qd, qdd, repeats=repeats)
+    name, what = KERNELS[kernel]
     return dict(
         part="kernels",
-        kernel=kernel,
-        impl="rcm_jax (jit+vmap)",
+        kernel=name,
+        impl=f"rcm_jax {what} (jit+vmap)",
         batch=n,
         dtype=str(jnp.dtype(dtype)),
         threads="XLA",
@@ -301,7 +329,7 @@ def format_table(rows: list[dict]) -> list[str]:
     ]
 
 
-PARTS = ("rollout", "grad", "kernels", "reference", "compile")
+PARTS = ("rollout", "grad", "memory", "kernels", "reference", "compile")
 
 
 def _ints(text: str, name: str) -> list[int]:
@@ -348,6 +376,15 @@ def run_bench(args, log=print) -> list[str]:
                             b, n, args.grad_duration, max(1, args.repeats - 1), remat
                         ),
                     )
+    if "memory" in parts:
+        for b in backends:
+            for remat in args.remat.split(","):
+                add(
+                    "memory",
+                    gradient_throughput(
+                        b, args.mem_batch, args.mem_duration, remat=remat, run=False
+                    ),
+                )
     if "kernels" in parts:
         from rcm_jax import bench_ref
 
@@ -373,4 +410,100 @@ def run_bench(args, log=print) -> list[str]:
             add("compile", row)
     for name, rows in sections.items():
         lines += [f"## {name}", "", *format_table(rows), ""]
+    lines += ["## Ratios and targets", "", *targets(sections), ""]
     return lines
+
+
+def _best(rows, **match):
+    got = [r for r in rows if all(str(r.get(k)) == str(v) for k, v in match.items())]
+    return got
+
+
+def targets(sections: dict) -> list[str]:
+    """The issue's targets, each checked against the rows measured in this run (or 'not
+    measured in this run')."""
+    out = []
+    gpu = jax.default_backend() == "gpu"
+    kern = sections.get("kernels", [])
+    for kernel in ("rnea", "mass_matrix"):
+        for n in sorted({r["batch"] for r in kern}):
+            ours = [
+                r
+                for r in kern
+                if r["kernel"] == kernel
+                and r["batch"] == n
+                and r["impl"].startswith("rcm_jax")
+                and r["dtype"] == "float64"
+            ]
+            refs = [
+                r
+                for r in kern
+                if r["kernel"] == kernel and r["batch"] == n and r["impl"].startswith("Pinocchio")
+            ]
+            if ours and refs:
+                a = max(ours, key=lambda r: r["calls_per_s"])
+                b = max(refs, key=lambda r: r["calls_per_s"])
+                ratio = a["calls_per_s"] / b["calls_per_s"]
+                verdict = "met" if ratio >= 1 else "MISSED"
+                out.append(
+                    f"- {kernel}, batch {n}, float64: {a['impl']} {a['calls_per_s']:.3g}/s vs "
+                    f"{b['impl']} ({b['threads']} threads) {b['calls_per_s']:.3g}/s: "
+                    f"ratio {ratio:.2f} (target >= 1 on the CPU: {verdict if not gpu else 'n/a'})"
+                )
+    roll = sections.get("rollout", [])
+    ref = sections.get("reference", [])
+    best_ref = max(ref, key=lambda r: r["env_steps_per_s"]) if ref else None
+    for backend, goal in (("mjx", 1e7), ("model", 1e8)):
+        big = [r for r in roll if r["backend"] == backend and r["batch"] >= 16384]
+        if big:
+            r = max(big, key=lambda r: r["env_steps_per_s"])
+            line = (
+                f"- {backend} closed loop, batch {r['batch']}: {r['env_steps_per_s']:.3g} "
+                f"env-steps/s (GPU target {goal:.0e}: "
+                f"{'met' if r['env_steps_per_s'] >= goal else 'MISSED'})"
+            )
+            if best_ref:
+                ratio = r["env_steps_per_s"] / best_ref["env_steps_per_s"]
+                line += (
+                    f"; {ratio:.3g} x the CPU reference ({best_ref['env_steps_per_s']:.3g}/s on "
+                    f"{best_ref['threads']} processes; target >= 50: "
+                    f"{'met' if ratio >= 50 else 'MISSED'})"
+                )
+            out.append(line)
+        elif roll:
+            out.append(f"- {backend} closed loop at batch >= 16384: not measured in this run")
+    for g in sections.get("grad", []):
+        fwd = [r for r in roll if r["backend"] == g["backend"] and r["batch"] == g["batch"]]
+        line = (
+            f"- gradient, {g['backend']}, batch {g['batch']}, {g['steps']} steps "
+            f"(remat {g['remat']}): {g['env_steps_per_s']:.3g} env-steps/s"
+        )
+        if fwd:
+            ratio = g["env_steps_per_s"] / fwd[0]["env_steps_per_s"]
+            line += (
+                f", {ratio:.2f} x forward (target >= 0.25: {'met' if ratio >= 0.25 else 'MISSED'})"
+            )
+        if g.get("program_GB") is not None:
+            line += f"; XLA buffers {g['program_GB']:.3g} GB"
+        if g.get("device_peak_GB") is not None:
+            line += f", device peak {g['device_peak_GB']:.3g} GB"
+        if g["steps"] >= 10000 and g["batch"] >= 1024:
+            mem = g.get("device_peak_GB") or g.get("program_GB")
+            if mem is not None:
+                line += f" (10 s x 1024 in 16 GB: {'met' if mem <= 16 else 'MISSED'})"
+        out.append(line)
+    for g in sections.get("memory", []):
+        if g.get("program_GB") is not None:
+            ok = g["program_GB"] <= 16
+            out.append(
+                f"- gradient memory, {g['backend']}, batch {g['batch']}, {g['steps']} steps "
+                f"(remat {g['remat']}): XLA buffers {g['program_GB']:.3g} GB on "
+                f"{jax.default_backend()} (target: 10 s x 1024 in 16 GB: "
+                f"{'met' if ok or g['steps'] < 10000 else 'MISSED'})"
+            )
+    for c in sections.get("compile", []):
+        out.append(
+            f"- time to first result, {c['rollout']}: {c['first_result_s']:.3g} s "
+            f"(CPU target < 30 s: {'met' if c['first_result_s'] < 30 else 'MISSED'})"
+        )
+    return out or ["- no targets apply to the parts run"]

@@ -198,7 +198,7 @@ def main(argv=None) -> int:
     p.set_defaults(func=_cmd_plot)
 
     p = sub.add_parser("bench", help="throughputs side by side (see rcm_jax.bench)")
-    p.add_argument("--parts", default="rollout,grad,kernels,reference,compile")
+    p.add_argument("--parts", default="rollout,grad,memory,kernels,reference,compile")
     p.add_argument("--backends", default="model,mjx")
     p.add_argument("--sizes", default="1,64,1024", help="batch sizes of the model backend")
     p.add_argument("--mjx-sizes", default="1,64,1024", help="batch sizes of the mjx backend")
@@ -206,6 +206,8 @@ def main(argv=None) -> int:
     p.add_argument("--grad-sizes", default="64", help="batch sizes of the gradient part")
     p.add_argument("--grad-duration", type=float, default=1.0, help="simulated s per gradient")
     p.add_argument("--remat", default="step", help="checkpointing of the gradient: step,sample")
+    p.add_argument("--mem-batch", type=int, default=1024, help="batch of the memory part")
+    p.add_argument("--mem-duration", type=float, default=10.0, help="s of the memory part")
     p.add_argument("--kernel-sizes", default="1024", help="batch sizes of the kernel part")
     p.add_argument("--ref-sizes", default="64", help="members of the CPU reference loop")
     p.add_argument("--repeats", type=int, default=3, help="timed calls per figure (median)")

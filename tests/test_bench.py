@@ -1,0 +1,118 @@
+"""`rcm-jax bench` (`rcm_jax.bench`): the report and its target verdicts.
+
+Throughputs are never asserted here (benchmarks report them; timed unit tests would be flaky):
+the tests check that a tiny run produces a well-formed report from real measurements and that
+the verdicts compare the right rows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rcm_jax import bench
+from rcm_jax.cli import main
+
+pytestmark = pytest.mark.float32
+
+
+def test_a_tiny_bench_run_writes_a_report(tmp_path):
+    out = tmp_path / "cpu.md"
+    code = main(
+        [
+            "bench",
+            "--parts",
+            "rollout,kernels",
+            "--backends",
+            "model",
+            "--sizes",
+            "2",
+            "--duration",
+            "0.02",
+            "--kernel-sizes",
+            "16",
+            "--repeats",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    text = out.read_text()
+    assert text.startswith("# rcm-jax bench")
+    assert "Command: `rcm-jax bench --parts rollout,kernels" in text
+    assert "## rollout" in text and "## kernels" in text and "## Ratios and targets" in text
+    # rcm_jax, MuJoCo C and (test extra) Pinocchio rows, side by side
+    assert "rcm_jax RNEA (jit+vmap)" in text and "MuJoCo C" in text and "Pinocchio" in text
+    assert "- rnea, batch 16, float64:" in text
+
+
+def _row(**kw):
+    return kw
+
+
+def test_target_verdicts_use_the_matching_rows():
+    sections = {
+        "kernels": [
+            _row(
+                kernel="rnea",
+                batch=64,
+                impl="rcm_jax RNEA (jit+vmap)",
+                dtype="float64",
+                calls_per_s=2e6,
+                threads="XLA",
+            ),
+            _row(
+                kernel="rnea",
+                batch=64,
+                impl="rcm_jax RNEA (jit+vmap)",
+                dtype="float32",
+                calls_per_s=9e9,
+                threads="XLA",
+            ),  # float32 must not be compared
+            _row(
+                kernel="rnea",
+                batch=64,
+                impl="Pinocchio 4 rneaInParallel",
+                dtype="float64",
+                calls_per_s=4e6,
+                threads=2,
+            ),
+        ],
+        "rollout": [
+            _row(backend="mjx", batch=16384, env_steps_per_s=2e7),
+            _row(backend="model", batch=16384, env_steps_per_s=5e7),
+            _row(backend="model", batch=1024, env_steps_per_s=1e7),
+        ],
+        "reference": [_row(env_steps_per_s=1e6, threads=16)],
+        "grad": [
+            _row(
+                backend="model",
+                batch=1024,
+                steps=10000,
+                remat="step",
+                env_steps_per_s=2e6,
+                program_GB=3.0,
+            )
+        ],
+        "compile": [_row(rollout="demo", first_result_s=31.0)],
+    }
+    lines = bench.targets(sections)
+    text = "\n".join(lines)
+    assert "rnea, batch 64, float64" in text and "ratio 0.50" in text and "MISSED" in lines[0]
+    mjx = next(x for x in lines if x.startswith("- mjx"))
+    assert "met" in mjx and "20 x the CPU reference" in mjx and "target >= 50: MISSED" in mjx
+    model = next(x for x in lines if x.startswith("- model"))
+    assert "GPU target 1e+08: MISSED" in model
+    grad = next(x for x in lines if x.startswith("- gradient"))
+    assert "0.20 x forward (target >= 0.25: MISSED)" in grad and "16 GB: met" in grad
+    assert "31 s (CPU target < 30 s: MISSED)" in lines[-1]
+
+
+def test_random_states_lie_within_the_joint_limits():
+    from rcm_jax.params import lwr4plus
+
+    q, qd, qdd = bench.random_states(500)
+    p = lwr4plus()
+    assert q.shape == qd.shape == qdd.shape == (500, 7)
+    assert np.all(q >= np.asarray(p.q_min)) and np.all(q <= np.asarray(p.q_max))
