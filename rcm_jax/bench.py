@@ -152,32 +152,27 @@ def gradient_throughput(
     compiled = jax.jit(jax.value_and_grad(loss, has_aux=True)).lower(theta, batch).compile()
     compile_s = time.perf_counter() - t0
     program = _program_bytes(compiled)
-    if not run:
-        return dict(
-            part="memory",
-            backend=backend,
-            batch=n,
-            steps=batch.n_steps,
-            dtype=str(batch.K_0.dtype),
-            remat=remat,
-            compile_s=compile_s,
-            program_GB=None if program is None else program / 1e9,
-        )
-    _, run, ((value, _), grad) = timed(compiled, theta, batch, repeats=repeats)
-    finite = bool(np.isfinite(float(value))) and all(
-        bool(np.all(np.isfinite(np.asarray(g)))) for g in grad.values()
-    )
-    return dict(
-        part="grad",
+    row = dict(
+        part="grad" if run else "memory",
         backend=backend,
         batch=n,
         steps=batch.n_steps,
         dtype=str(batch.K_0.dtype),
         remat=remat,
         compile_s=compile_s,
-        run_s=run,
-        env_steps_per_s=n * batch.n_steps / run,
-        program_GB=None if program is None else program / 1e9,
+    )
+    program_GB = None if program is None else program / 1e9
+    if not run:
+        return dict(row, program_GB=program_GB)
+    _, run_s, ((value, _), grad) = timed(compiled, theta, batch, repeats=repeats)
+    finite = bool(np.isfinite(float(value))) and all(
+        bool(np.all(np.isfinite(np.asarray(g)))) for g in grad.values()
+    )
+    return dict(
+        row,
+        run_s=run_s,
+        env_steps_per_s=n * batch.n_steps / run_s,
+        program_GB=program_GB,
         device_peak_GB=None if _peak_bytes() is None else _peak_bytes() / 1e9,
         finite=finite,
     )
@@ -342,8 +337,11 @@ def _ints(text: str, name: str) -> list[int]:
     return vals
 
 
-def run_bench(args, log=print) -> list[str]:
-    """Run the requested parts; returns the report's lines (also printed as rows arrive)."""
+def run_bench(args, log=print, partial=None) -> list[str]:
+    """Run the requested parts; returns the report's lines (also printed as rows arrive).
+
+    `partial(lines)` receives the report so far after every row, so a run cut short (a time
+    limit, an interruption) still leaves the rows it measured."""
     parts = [p for p in args.parts.split(",") if p]
     for p in parts:
         if p not in PARTS:
@@ -358,9 +356,17 @@ def run_bench(args, log=print) -> list[str]:
     ]
     sections: dict[str, list[dict]] = {}
 
+    def report():
+        out = list(lines)
+        for name, rows in sections.items():
+            out += [f"## {name}", "", *format_table(rows), ""]
+        return out + ["## Ratios and targets", "", *targets(sections), ""]
+
     def add(section, row):
         sections.setdefault(section, []).append(row)
         log(f"{section}: " + ", ".join(f"{k}={v}" for k, v in row.items()))
+        if partial is not None:
+            partial(report() + ["(incomplete: the run is still going or was cut short)", ""])
 
     if "rollout" in parts:
         for b in backends:
@@ -408,10 +414,7 @@ def run_bench(args, log=print) -> list[str]:
     if "compile" in parts:
         for row in time_to_first_result():
             add("compile", row)
-    for name, rows in sections.items():
-        lines += [f"## {name}", "", *format_table(rows), ""]
-    lines += ["## Ratios and targets", "", *targets(sections), ""]
-    return lines
+    return report()
 
 
 def _best(rows, **match):

@@ -89,17 +89,21 @@ def _cmd_bench(args) -> int:
 
     from rcm_jax.bench import run_bench
 
-    lines = run_bench(args)
     command = "rcm-jax bench " + " ".join(shlex.quote(a) for a in args.argv)
-    text = "\n".join(["# rcm-jax bench", "", f"Command: `{command}`", "", *lines]) + "\n"
-    print(text)
+
+    def write(lines):
+        text = "\n".join(["# rcm-jax bench", "", f"Command: `{command}`", "", *lines]) + "\n"
+        if args.out:
+            out = Path(args.out)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            tmp = out.with_suffix(".tmp")
+            tmp.write_text(text)
+            tmp.replace(out)
+        return text
+
+    print(write(run_bench(args, partial=write)))
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_suffix(".tmp")
-        tmp.write_text(text)
-        tmp.replace(out)
-        print(f"wrote {out}")
+        print(f"wrote {args.out}")
     return 0
 
 

@@ -15,11 +15,32 @@ from pathlib import Path
 _PKG = Path(__file__).resolve().parent
 
 
+# the modules whose code decides the numbers in a sweep table or a tuning run (not the CLI,
+# plots, benchmarks or progress output, whose edits change no result)
+NUMERIC_MODULES = (
+    "params",
+    "kinematics",
+    "dynamics",
+    "rcm",
+    "kinematic_sim",
+    "identification",
+    "mjcf",
+    "observer",
+    "profiles",
+    "scenario",
+    "sim",
+    "metrics",
+    "tune",
+    "tune_run",
+    "sweep",
+)
+
+
 @functools.cache
 def code_digest() -> str:
-    """sha256 (16 hex digits) of rcm_jax's sources, its data files and the committed MJCF."""
+    """sha256 (16 hex digits) of rcm_jax's numerical modules, its data files and the MJCF."""
     h = hashlib.sha256()
-    files = sorted(_PKG.glob("*.py")) + sorted((_PKG / "data").glob("*.toml"))
+    files = [_PKG / f"{m}.py" for m in NUMERIC_MODULES] + sorted((_PKG / "data").glob("*.toml"))
     mjcf = _PKG.parent / "mjcf" / "lwr4plus.xml"
     if mjcf.exists():
         files.append(mjcf)

@@ -12,7 +12,6 @@ excluded, second call timed). Writes a markdown report.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import platform
 import time
 from pathlib import Path
@@ -23,36 +22,12 @@ import numpy as np
 
 import rcm_jax
 from rcm_jax import sim
+from rcm_jax.bench import thesis_members
 from rcm_jax.metrics import batch_metrics, summarize
-from rcm_jax.scenario import make_scenario
-
-Q_CONV = [-1.7549582, -2.0145941, 1.395171, -1.1897038, -0.80003202, -1.1183525, 0.0]
 
 
 def members(n: int, duration: float, backend: str, seed: int = 0):
-    sc = make_scenario(
-        {
-            "task": {"q0": Q_CONV},
-            "force": {"kind": "sine", "amplitude": 1.0, "frequency": 0.25, "t_on": 0.1},
-            "timing": {"duration": duration, "log_every": 10, "settle_time": 0.1},
-            "sim": {"backend": backend},
-        }
-    )
-    rng = np.random.default_rng(seed)
-    hz = rng.uniform(0.1, 2.0, n)
-    amp = rng.uniform(0.5, 3.0, n)
-    ang = rng.uniform(0, 2 * np.pi, n)
-    u = np.stack([np.cos(ang), np.sin(ang), np.zeros(n)], 1)
-    k0 = np.exp(rng.uniform(np.log(2.0), np.log(100.0), n))
-    batch = sim.tile(sc, n)
-    force = dataclasses.replace(
-        batch.force,
-        sine_amp=jnp.asarray(amp[:, None] * u, batch.force.sine_amp.dtype),
-        sine_hz=jnp.asarray(hz, batch.force.sine_hz.dtype),
-    )
-    return batch.replace(
-        force=force, K_0=jnp.asarray(np.repeat(k0[:, None], 7, 1), batch.K_0.dtype)
-    )
+    return thesis_members(n, duration, backend, seed)
 
 
 def timed(batch):

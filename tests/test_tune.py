@@ -53,9 +53,10 @@ def _first(batch):
 # 1. gradients against central finite differences (x64)
 
 
-def _fd_scenario(q0, contact=False, **control):
+def _fd_scenario(q0, contact=False, duration=HORIZON, extra=None, **control):
     """0.1 s from q0 under a 2 N, 5 Hz sine from t = 0, admittance reaction (so K_react enters
-    through f_hat -> trocar reference -> RCM error even without contact), K_0 = 80/s."""
+    through f_hat -> trocar reference -> RCM error even without contact), K_0 = 80/s; `extra`
+    adds sections."""
     tissue = (
         dict(stiffness=300.0, damping=5.0, motion_amp=[0.003, 0.002, 0.0], motion_hz=2.0)
         if contact
@@ -64,7 +65,7 @@ def _fd_scenario(q0, contact=False, **control):
     return make_scenario(
         {
             "task": {"q0": q0},
-            "timing": {"duration": HORIZON, "log_every": 1, "settle_time": 0.0},
+            "timing": {"duration": duration, "log_every": 1, "settle_time": 0.0},
             "force": {
                 "kind": "sine",
                 "amplitude": 2.0,
@@ -76,6 +77,7 @@ def _fd_scenario(q0, contact=False, **control):
             "contact": tissue,
             "reaction": {"mode": "admittance", "K_react": 0.005},
             "control": control,
+            **(extra or {}),
         }
     )
 
@@ -164,24 +166,8 @@ def _x64_mjx_loss():
 def _mjx_fd_scenario(q0):
     """20 ms on the `mjx` backend (constraint-free MJCF) with unmodelled Coulomb friction, so
     the gradient also passes through MuJoCo's implicit damping of the friction."""
-    return make_scenario(
-        {
-            "task": {"q0": q0},
-            "timing": {"duration": 0.02, "log_every": 1, "settle_time": 0.0},
-            "force": {
-                "kind": "sine",
-                "amplitude": 2.0,
-                "frequency": 5.0,
-                "t_on": 0.0,
-                "direction": [0.6, 0.8, 0.0],
-            },
-            "observer": {"K_0": [80.0] * 7},
-            "reaction": {"mode": "admittance", "K_react": 0.005},
-            "mismatch": {"coulomb": [0.2] * 7},
-            "control": {"clamp": 2.0},
-            "sim": {"backend": "mjx"},
-        }
-    )
+    extra = {"mismatch": {"coulomb": [0.2] * 7}, "sim": {"backend": "mjx"}}
+    return _fd_scenario(q0, duration=0.02, extra=extra, clamp=2.0)
 
 
 @pytest.mark.slow
