@@ -372,8 +372,9 @@ def run_bench(args, log=print, partial=None) -> list[str]:
         for b in backends:
             for n in _ints(args.sizes if b == "model" else args.mjx_sizes, "--sizes"):
                 add("rollout", rollout_throughput(b, n, args.duration, args.repeats))
+    grad_backends = [b for b in (args.grad_backends or args.backends).split(",") if b]
     if "grad" in parts:
-        for b in backends:
+        for b in grad_backends:
             for n in _ints(args.grad_sizes, "--grad-sizes"):
                 for remat in args.remat.split(","):
                     add(
@@ -383,7 +384,7 @@ def run_bench(args, log=print, partial=None) -> list[str]:
                         ),
                     )
     if "memory" in parts:
-        for b in backends:
+        for b in grad_backends:
             for remat in args.remat.split(","):
                 add(
                     "memory",

@@ -207,6 +207,7 @@ def main(argv=None) -> int:
     p.add_argument("--sizes", default="1,64,1024", help="batch sizes of the model backend")
     p.add_argument("--mjx-sizes", default="1,64,1024", help="batch sizes of the mjx backend")
     p.add_argument("--duration", type=float, default=1.0, help="simulated s per rollout")
+    p.add_argument("--grad-backends", default=None, help="backends of grad/memory (--backends)")
     p.add_argument("--grad-sizes", default="64", help="batch sizes of the gradient part")
     p.add_argument("--grad-duration", type=float, default=1.0, help="simulated s per gradient")
     p.add_argument("--remat", default="step", help="checkpointing of the gradient: step,sample")
