@@ -18,8 +18,10 @@ def _cmd_demo(args) -> int:
 
 def _cmd_reproduce(args) -> int:
     from rcm_jax.reproduce import run_reproduce
+    from rcm_jax.scenario import load_fragment
 
-    run_reproduce(args.out, backend=args.backend, quick=args.quick)
+    gains = load_fragment(args.gains) if args.gains else None
+    run_reproduce(args.out, backend=args.backend, quick=args.quick, gains=gains)
     return 0
 
 
@@ -65,7 +67,7 @@ def _cmd_simulate(args) -> int:
 def _cmd_sweep(args) -> int:
     from rcm_jax.sweep import load_sweep, run_sweep
 
-    sweep = load_sweep(args.file)
+    sweep = load_sweep(args.file, gains=args.gains)
     result = run_sweep(sweep, out=args.out, chunk=args.chunk, max_chunks=args.max_chunks)
     if not result["complete"]:
         return 1
@@ -171,6 +173,11 @@ def main(argv=None) -> int:
         help="physics: rcm_jax's own dynamics (CPU default) or MuJoCo MJX",
     )
     p.add_argument("--quick", action="store_true", help="10x shorter runs (smoke test)")
+    p.add_argument(
+        "--gains",
+        default=None,
+        help="scenario fragment replacing the thesis gains (tuned_gains.toml)",
+    )
     p.set_defaults(func=_cmd_reproduce)
 
     p = sub.add_parser("kinematic", help="thesis section 5.2 kinematic RCM experiment")
@@ -195,6 +202,9 @@ def main(argv=None) -> int:
     p.add_argument("--chunk", type=int, default=None, help="members per compiled call")
     p.add_argument("--max-chunks", type=int, default=None, help="stop after this many chunks")
     p.add_argument("--no-plot", action="store_true", help="skip the figures at the end")
+    p.add_argument(
+        "--gains", default=None, help="scenario fragment merged into the base (tuned_gains.toml)"
+    )
     p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("plot", help="redraw a sweep's figures from its result store")

@@ -8,6 +8,7 @@ thesis's q0 = 0, so that the approach need not be simulated again for each.
 from __future__ import annotations
 
 import csv
+import json
 import time
 from pathlib import Path
 
@@ -18,7 +19,8 @@ from rcm_jax import plots_thesis, profiles, progress
 from rcm_jax.kinematic_sim import simulate_kinematic, thesis_kinematic_scenario
 from rcm_jax.metrics import Metrics, batch_metrics, trajectory_metrics
 from rcm_jax.params import lwr4plus, thesis_scenario_table
-from rcm_jax.scenario import make_scenario
+from rcm_jax.scenario import make_scenario as _make_scenario
+from rcm_jax.scenario import merge_config
 from rcm_jax.sim import simulate, simulate_batch, stack
 
 A = profiles.DEFAULT_AMPLITUDES
@@ -63,8 +65,22 @@ def _metric_row(name: str, m: Metrics) -> dict:
     )
 
 
-def run_reproduce(out_dir="results/thesis", backend: str = "model", quick: bool = False, log=print):
-    """Run every experiment; write figures, metrics.md/.csv. `quick` shortens all runs (tests)."""
+def _with_defaults(defaults):
+    def make(cfg):
+        return _make_scenario(merge_config(defaults, cfg) if defaults else cfg)
+
+    return make
+
+
+def run_reproduce(
+    out_dir="results/thesis", backend: str = "model", quick: bool = False, log=print, gains=None
+):
+    """Run every experiment; write figures, metrics.md/.csv. `quick` shortens all runs (tests).
+
+    `gains`: a scenario fragment ({section: {key: value}}, e.g. the tuned_gains.toml of
+    `rcm-jax tune`) that replaces the thesis defaults of every experiment; gains an experiment
+    sets itself (the two K_RCM of the contact runs, K_react) still win."""
+    make_scenario = _with_defaults(gains)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -224,7 +240,7 @@ def run_reproduce(out_dir="results/thesis", backend: str = "model", quick: bool 
     progress.set_reporter(None)
 
     wall = time.perf_counter() - t0
-    _write(out, rows, timings, wall, backend, quick)
+    _write(out, rows, timings, wall, backend, quick, gains)
     log(f"reproduce: wrote {out}/ in {wall:.1f} s")
     return rows
 
@@ -237,7 +253,7 @@ def _fmt(v):
     return str(v)
 
 
-def _write(out: Path, rows, timings, wall, backend, quick):
+def _write(out: Path, rows, timings, wall, backend, quick, gains=None):
     keys = list(rows[0])
     with open(out / "metrics.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, keys)
@@ -258,6 +274,11 @@ def _write(out: Path, rows, timings, wall, backend, quick):
         f"device {jax.devices()[0]}, JAX {jax.__version__}); wall time {wall:.0f} s "
         "(" + ", ".join(f"{k}: {v:.0f} s" for k, v in timings.items()) + ").",
         "",
+        *(
+            [f"Gains from a fragment replace the thesis defaults: {json.dumps(gains)}.", ""]
+            if gains
+            else []
+        ),
         "Settings: the thesis's gains (K_RCM = K_t = 0.5, K_lambda = 0.5, clamp 0.5, "
         "K_0 = 10 /s), dt = 1 ms, computed-torque joint control K_P = 2500 /s^2, K_D = 100 /s, "
         "exact model, no encoder noise. The thesis prints no force amplitudes; those used are "

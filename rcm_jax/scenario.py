@@ -380,6 +380,37 @@ def make_scenario(overrides: dict | None = None, dtype=None, source: str = "scen
     return scenario_from_config(validate(overrides or {}, source), dtype)
 
 
+def load_fragment(path: str | Path) -> dict:
+    """A scenario TOML fragment ({section: {key: value}}, e.g. `rcm-jax tune`'s tuned_gains.toml)
+    whose sections and keys are checked against the scenario schema (values are checked when
+    the fragment is merged into a scenario)."""
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML: {err}") from err
+    for section, body in doc.items():
+        if section not in _SCHEMA:
+            raise ValueError(
+                f"{path}: unknown section [{section}]; expected one of {sorted(_SCHEMA)}"
+            )
+        if not isinstance(body, dict):
+            raise ValueError(f"{path}: [{section}] must be a table")
+        for key in body:
+            if key not in _SCHEMA[section]:
+                known = sorted(_SCHEMA[section])
+                raise ValueError(f"{path}: unknown key {section}.{key}; expected one of {known}")
+    return doc
+
+
+def merge_config(base: dict, over: dict) -> dict:
+    """{section: {key: value}} of `base` with `over`'s keys replacing base's, section by section."""
+    out = {k: dict(v) for k, v in base.items()}
+    for section, body in over.items():
+        out.setdefault(section, {}).update(body)
+    return out
+
+
 def load_scenario(path: str | Path, dtype=None) -> Scenario:
     """Read and validate a scenario TOML file (errors name the file and the key)."""
     path = Path(path)

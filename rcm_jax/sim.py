@@ -413,9 +413,14 @@ def rollout(
     return traj
 
 
-@functools.lru_cache(maxsize=2)
 def base_mjx_model():
-    """The constraint-free MJX model of the committed MJCF (impl='jax', differentiable)."""
+    """The constraint-free MJX model of the committed MJCF (impl='jax', differentiable), in the
+    default float dtype of the caller (float64 under x64)."""
+    return _base_mjx_model(str(jnp.zeros(()).dtype))
+
+
+@functools.lru_cache(maxsize=2)
+def _base_mjx_model(dtype_name: str):
     from mujoco import mjx
 
     from rcm_jax.mjcf import load_model

@@ -66,7 +66,13 @@ import numpy as np
 from rcm_jax import metrics as _metrics
 from rcm_jax import progress as _progress
 from rcm_jax import provenance, sim
-from rcm_jax.scenario import _SCHEMA, scenario_from_config, validate
+from rcm_jax.scenario import (
+    _SCHEMA,
+    load_fragment,
+    merge_config,
+    scenario_from_config,
+    validate,
+)
 
 # fields that change the compiled program: one value per sweep
 STATIC_FIELDS = {
@@ -144,7 +150,8 @@ class Sweep:
     axes: tuple[Axis, ...]
     plots: tuple[dict, ...]
     text: str  # the file as given
-    digest: str  # hash of the parsed content
+    digest: str  # hash of the parsed content (with the gains fragment merged)
+    gains_text: str | None = None  # the gains fragment as given, stored as gains.toml
 
     @property
     def n_points(self) -> int:
@@ -243,8 +250,13 @@ def _parse_axis(field: str, spec, source: str, mode: str) -> Axis:
     return Axis(field, None, low, high, n, scale)
 
 
-def load_sweep(path: str | Path | None = None, text: str | None = None, name=None) -> Sweep:
-    """Read and check a sweep file; every error names the entry. Nothing is simulated."""
+def load_sweep(
+    path: str | Path | None = None, text: str | None = None, name=None, gains=None
+) -> Sweep:
+    """Read and check a sweep file; every error names the entry. Nothing is simulated.
+
+    `gains`: a scenario fragment file (e.g. `rcm-jax tune`'s tuned_gains.toml) merged into the
+    base scenario; it is part of the sweep's hash and is stored with the results."""
     source = str(path) if path is not None else "sweep"
     if text is None:
         text = Path(path).read_text()
@@ -252,6 +264,11 @@ def load_sweep(path: str | Path | None = None, text: str | None = None, name=Non
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"{source}: not valid TOML: {err}") from err
+    gains_text = None
+    if gains is not None:
+        fragment = load_fragment(gains)
+        gains_text = Path(gains).read_text()
+        doc = dict(doc, scenario=merge_config(doc.get("scenario", {}), fragment))
     for section in doc:
         if section not in ("sweep", "scenario", "vary", "plot"):
             raise ValueError(
@@ -320,6 +337,7 @@ def load_sweep(path: str | Path | None = None, text: str | None = None, name=Non
         plots=plots,
         text=text,
         digest=digest[:16],
+        gains_text=gains_text,
     )
     if sweep.n_members < 1:
         raise ValueError(f"{source}: the sweep has no members")
@@ -590,6 +608,8 @@ def run_sweep(
     if primary:
         chunk_dir.mkdir(parents=True, exist_ok=True)
         (out / "sweep.toml").write_text(sweep.text)
+        if sweep.gains_text is not None:
+            (out / "gains.toml").write_text(sweep.gains_text)
     done = {i for i in range(n_chunks) if (chunk_dir / f"chunk_{i:05d}.npz").exists()}
     if meta is None:
         meta = dict(
@@ -780,7 +800,10 @@ def store_sweep(out: str | Path) -> Sweep:
     if not (out / "sweep.toml").exists() or not (out / "meta.json").exists():
         raise FileNotFoundError(f"{out}: not a sweep result directory (no sweep.toml/meta.json)")
     meta = json.loads((out / "meta.json").read_text())
-    return load_sweep(out / "sweep.toml", name=meta["sweep"])
+    gains = out / "gains.toml"
+    return load_sweep(
+        out / "sweep.toml", name=meta["sweep"], gains=gains if gains.exists() else None
+    )
 
 
 def describe_field_value(v: Any) -> float:

@@ -461,10 +461,10 @@ def test_mjx_and_model_backends_agree(short):
     assert motion > 0.05
     assert not tr_mjx.diverged.any() and not tr_model.diverged.any()
     # Same equations (same consistent inertias, semi-implicit Euler, friction's damping D(qd)
-    # implicit in both: MuJoCo's (M + h D) through dof_damping); different algorithms (MuJoCo's CRB/Cholesky and
-    # kinematics vs rcm_jax's) round differently in float32: measured 2e-8 rad, 1e-6 rad/s and
-    # 9e-4 N (the estimate starts near the singularity). The bounds leave 10-500x and stay far
-    # below the motion and the force.
+    # implicit in both: MuJoCo's (M + h D) through dof_damping); different algorithms (MuJoCo's
+    # CRB/Cholesky and kinematics vs rcm_jax's) round differently in float32: measured 3e-8 rad,
+    # 2e-6 rad/s and 3e-4 N (the estimate starts near the singularity). The bounds leave
+    # 10-500x and stay far below the motion and the force.
     assert dq < 1e-5
     assert dqd < 1e-3
     assert df < 1e-2

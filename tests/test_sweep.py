@@ -363,3 +363,31 @@ def test_a_killed_sweep_restarts_without_losing_or_duplicating_rows(full, tmp_pa
     table = _table(out)
     assert [int(r[0]) for r in table[1:]] == list(range(8))  # none lost, none twice
     _same_table(table, _table(full["out"]))  # and chunking (1 vs 3) changes nothing
+
+
+def test_a_tuned_gains_fragment_is_merged_hashed_and_stored(tmp_path):
+    frag = tmp_path / "tuned_gains.toml"
+    frag.write_text("[control]\nK_rcm = [5.0, 5.0, 5.0]\n[reaction]\nK_react = 0.002\n")
+    plain = sw.load_sweep(text=TINY)
+    tuned = sw.load_sweep(text=TINY, gains=frag)
+    assert tuned.base["control"]["K_rcm"] == [5.0, 5.0, 5.0]
+    assert tuned.base["reaction"]["K_react"] == 0.002
+    assert plain.base["control"]["K_rcm"] != [5.0, 5.0, 5.0]
+    assert tuned.digest != plain.digest  # a store made without it refuses it, and vice versa
+    assert tuned.gains_text == frag.read_text()
+    frag.write_text("[control]\nK_rcmm = [5.0, 5.0, 5.0]\n")
+    with pytest.raises(ValueError, match="unknown key control.K_rcmm"):
+        sw.load_sweep(text=TINY, gains=frag)
+
+
+def test_reproduce_takes_the_fragment_as_its_defaults():
+    from rcm_jax.reproduce import _with_defaults
+
+    make = _with_defaults({"observer": {"K_0": [40.0] * 7}, "control": {"K_rcm": [5.0] * 3}})
+    sc = make({"control": {"K_t": [2.0] * 3}})
+    np.testing.assert_allclose(sc.K_0, 40.0)
+    np.testing.assert_allclose(sc.gains.K_rcm, 5.0)
+    # a gain the experiment sets itself wins over the fragment
+    sc = make({"control": {"K_rcm": [0.5] * 3}})
+    np.testing.assert_allclose(sc.gains.K_rcm, 0.5)
+    np.testing.assert_allclose(sc.K_0, 40.0)

@@ -629,3 +629,30 @@ def test_contact_with_zero_stiffness_exerts_no_force():
     p6, p7, v = jnp.array([0.0, 0.0, 0.3]), jnp.zeros(3), jnp.array([0.1, 0.0, 0.0])
     f, _, _ = profiles.contact_force(contact, 0.0, p6, p7, v, v)
     np.testing.assert_array_equal(np.asarray(f), 0.0)
+
+
+@pytest.mark.slow
+def test_nested_checkpointing_gives_the_same_gradient():
+    """remat="sample" (checkpoint each logged sample around per-step checkpoints) only trades
+    memory for recomputation: its gradient equals the one without checkpointing."""
+    sc = make_scenario(
+        {
+            "task": {"q0": Q_CONV},
+            "timing": {"duration": 0.02, "log_every": 5, "settle_time": 0.0},
+            "force": {"kind": "sine", "amplitude": 2.0, "frequency": 5.0, "t_on": 0.0},
+            "observer": {"K_0": [80.0] * 7},
+        }
+    )
+    nominal, consistent, mjx_base = sim._inputs(sc, None)
+
+    def loss(k0, remat):
+        s = sc.replace(K_0=k0)
+        traj = sim.rollout(sim.models_for(nominal, consistent, mjx_base, s), s, remat=remat)
+        return jnp.sum(traj.f_hat**2) + jnp.sum(traj.q)
+
+    g_plain = jax.jit(jax.grad(lambda k: loss(k, False)))(sc.K_0)
+    g_nested = jax.jit(jax.grad(lambda k: loss(k, "sample")))(sc.K_0)
+    assert np.max(np.abs(np.asarray(g_plain))) > 0
+    np.testing.assert_allclose(np.asarray(g_nested), np.asarray(g_plain), rtol=1e-10, atol=1e-14)
+    with pytest.raises(ValueError, match="remat: expected"):
+        sim.rollout(sim.models_for(nominal, consistent, mjx_base, sc), sc, remat="every")
