@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rcm_jax.bench_ref import cpu_count, random_states
+
 Q_CONV = [-1.7549582, -2.0145941, 1.395171, -1.1897038, -0.80003202, -1.1183525, 0.0]
 
 
@@ -77,17 +79,8 @@ def device_line() -> str:
     d = jax.devices()[0]
     return (
         f"{len(jax.devices())} x {d.device_kind} ({jax.default_backend()}), host "
-        f"{platform.machine()} with {_cpu_count()} CPU cores, JAX {jax.__version__}"
+        f"{platform.machine()} with {cpu_count()} CPU cores, JAX {jax.__version__}"
     )
-
-
-def _cpu_count() -> int:
-    import os
-
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
 
 
 def _peak_bytes() -> int | None:
@@ -218,17 +211,6 @@ def _kernel_fns(params):
         "control_step": control_step,
         "observer_step": observer_step,
     }
-
-
-def random_states(n: int, seed: int = 0):
-    """(q, qd, qdd) float64 NumPy batches within the joint limits."""
-    from rcm_jax.params import lwr4plus
-
-    rng = np.random.default_rng(seed)
-    p = lwr4plus()
-    lo, hi = np.asarray(p.q_min, np.float64), np.asarray(p.q_max, np.float64)
-    q = rng.uniform(lo, hi, (n, 7))
-    return q, rng.uniform(-1, 1, (n, 7)), rng.uniform(-2, 2, (n, 7))
 
 
 def kernel_throughput(kernel: str, n: int, x64: bool = True, repeats: int = 5) -> dict:
@@ -395,7 +377,7 @@ def run_bench(args, log=print, partial=None) -> list[str]:
     if "kernels" in parts:
         from rcm_jax import bench_ref
 
-        threads = _cpu_count()
+        threads = cpu_count()
         for n in _ints(args.kernel_sizes, "--kernel-sizes"):
             for k in KERNELS:
                 for x64 in (True, False):
@@ -409,7 +391,7 @@ def run_bench(args, log=print, partial=None) -> list[str]:
             add(
                 "reference",
                 bench_ref.reference_throughput(
-                    n, args.duration, _cpu_count(), repeats=max(1, args.repeats - 1), check=True
+                    n, args.duration, cpu_count(), repeats=max(1, args.repeats - 1), check=True
                 ),
             )
     if "compile" in parts:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rcm_jax import bench
+from rcm_jax import bench, bench_ref
 from rcm_jax.cli import main
 
 pytestmark = pytest.mark.float32
@@ -110,8 +110,10 @@ def test_target_verdicts_use_the_matching_rows():
 
 
 def test_random_states_lie_within_the_joint_limits():
+    """rcm_jax and the references are timed on the same states (bench_ref.random_states)."""
     from rcm_jax.params import lwr4plus
 
+    assert bench.random_states is bench_ref.random_states
     q, qd, qdd = bench.random_states(500)
     p = lwr4plus()
     assert q.shape == qd.shape == qdd.shape == (500, 7)
