@@ -223,6 +223,7 @@ def kernel_throughput(kernel: str, n: int, x64: bool = True, repeats: int = 5) -
         fn = jax.jit(jax.vmap(_kernel_fns(params)[kernel]))
         q, qd, qdd = (jnp.asarray(x, dtype) for x in random_states(n))
         first, run, _ = timed(fn, q, qd, qdd, repeats=repeats)
+        flops = _flops(fn.lower(q, qd, qdd))
     name, what = KERNELS[kernel]
     return dict(
         part="kernels",
@@ -234,7 +235,20 @@ def kernel_throughput(kernel: str, n: int, x64: bool = True, repeats: int = 5) -
         compile_s=first - run,
         run_s=run,
         calls_per_s=n / run,
+        flops_per_call=None if flops is None else flops / n,
+        GFLOP_per_s=None if flops is None else flops / run / 1e9,
     )
+
+
+def _flops(lowered) -> float | None:
+    """XLA's flop count of a lowered program (its cost analysis; None where not reported)."""
+    try:
+        cost = lowered.cost_analysis()
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return None
+    if isinstance(cost, list):
+        cost = cost[0] if cost else None
+    return None if not cost or "flops" not in cost else float(cost["flops"])
 
 
 _COMPILE_SNIPPET = """
@@ -431,11 +445,17 @@ def targets(sections: dict) -> list[str]:
                 b = max(refs, key=lambda r: r["calls_per_s"])
                 ratio = a["calls_per_s"] / b["calls_per_s"]
                 verdict = "met" if ratio >= 1 else "MISSED"
-                out.append(
+                line = (
                     f"- {kernel}, batch {n}, float64: {a['impl']} {a['calls_per_s']:.3g}/s vs "
                     f"{b['impl']} ({b['threads']} threads) {b['calls_per_s']:.3g}/s: "
                     f"ratio {ratio:.2f} (target >= 1 on the CPU: {verdict if not gpu else 'n/a'})"
                 )
+                if a.get("flops_per_call") and a.get("GFLOP_per_s"):
+                    line += (
+                        f"; XLA counts {a['flops_per_call']:.0f} flops a call, run at "
+                        f"{a['GFLOP_per_s']:.2g} GFLOP/s"
+                    )
+                out.append(line)
     roll = sections.get("rollout", [])
     ref = sections.get("reference", [])
     best_ref = max(ref, key=lambda r: r["env_steps_per_s"]) if ref else None

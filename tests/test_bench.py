@@ -45,6 +45,19 @@ def test_a_tiny_bench_run_writes_a_report(tmp_path):
     # rcm_jax, MuJoCo C and (test extra) Pinocchio rows, side by side
     assert "rcm_jax RNEA (jit+vmap)" in text and "MuJoCo C" in text and "Pinocchio" in text
     assert "- rnea, batch 16, float64:" in text
+    assert "flops_per_call" in text and "flops a call, run at" in text
+
+
+def test_kernel_rows_carry_xla_flop_counts():
+    """The flop count is XLA's for the whole batch, divided per call: apart from a few flops
+    shared by the batch it does not depend on the batch size, and GFLOP/s is that count over
+    the measured time."""
+    rows = [bench.kernel_throughput("rnea", n, x64=True, repeats=1) for n in (4, 8)]
+    per_call = [r["flops_per_call"] for r in rows]
+    assert per_call[0] == pytest.approx(per_call[1], rel=0.01)  # less a few shared flops
+    assert 500 < per_call[0] < 20000  # one 7-link RNEA: thousands of flops, not tens or millions
+    r = rows[1]
+    assert r["GFLOP_per_s"] == pytest.approx(r["flops_per_call"] * r["calls_per_s"] / 1e9)
 
 
 def _row(**kw):
