@@ -11,15 +11,23 @@ reported as such), with its batch size, dtype and device. Parts:
   reference the same closed loop with MuJoCo C physics and NumPy control/observer, one process
             per core, checked against rcm_jax's trajectory before it is timed
   compile   time to the first result of the demo rollout
+  profile   where the time of the rnea and CRBA kernels goes: JAX's profiler trace, each XLA
+            thunk mapped to its HLO op and named scope (the "why" of the kernel rows)
 
 An env-step is one member advanced by one control period (1 ms), whatever the substeps.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import glob
+import gzip
+import json
 import platform
+import re
 import statistics
+import tempfile
 import time
 
 import jax
@@ -240,6 +248,110 @@ def kernel_throughput(kernel: str, n: int, x64: bool = True, repeats: int = 5) -
     )
 
 
+_HLO_LINE = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = .*? ([a-z][\w\-]*)\(")
+
+
+def _hlo_ops(hlo_text: str) -> dict[str, tuple[str, str]]:
+    """{instruction name: (opcode, op_name metadata)} of a compiled module's text."""
+    ops = {}
+    for line in hlo_text.splitlines():
+        m = _HLO_LINE.match(line)
+        if m:
+            name, opcode = m.group(1), m.group(2)
+            meta = re.search(r'op_name="([^"]*)"', line)
+            ops[name] = (opcode, meta.group(1) if meta else "")
+    return ops
+
+
+def _op_class(name: str, opcode: str) -> str:
+    """A thunk's kind of work, from its HLO opcode and (for fusions) the name XLA gave it."""
+    if opcode == "dot" or name.startswith("dot"):
+        return "dot_general"
+    if "concatenate" in name:
+        return "concatenate (stack)"
+    if opcode in ("copy", "transpose") or "copy" in name or "transpose" in name:
+        return "copy/transpose"
+    if "reduce" in name:
+        return "reduce"
+    if opcode == "fusion":
+        return "elementwise fusion"
+    return opcode
+
+
+def _scope(op_name: str) -> str:
+    """The named scopes of an op: 'jit(f)/vmap(rnea)/forward_kinematics/stack' -> 'rnea/
+    forward_kinematics'."""
+    parts = op_name.split("/")[1:-1]
+    parts = [re.sub(r"^(vmap|jvp|transpose)\((.*)\)$", r"\2", x) for x in parts]
+    return "/".join(x for x in parts if x) or "-"
+
+
+def kernel_profile(kernel: str, n: int, x64: bool = True, repeats: int = 3, top: int = 8):
+    """Where XLA spends `kernel`'s time (vmapped over n states, jitted): JAX's profiler trace of
+    `repeats` calls; every thunk is mapped to its HLO instruction, and the time is summed by
+    (named scope, kind of op). Thunks of one call can overlap on several threads, so shares are
+    of the summed thunk time, not of wall time. Rows: the `top` largest, then the rest."""
+    from rcm_jax.params import lwr4plus
+
+    with jax.enable_x64(x64):
+        dtype = jnp.float64 if x64 else jnp.float32
+        params = lwr4plus()
+        fn = jax.jit(jax.vmap(_kernel_fns(params)[kernel]))
+        q, qd, qdd = (jnp.asarray(x, dtype) for x in random_states(n))
+        compiled = fn.lower(q, qd, qdd).compile()
+        ops = _hlo_ops(compiled.as_text())
+        jax.block_until_ready(compiled(q, qd, qdd))
+        with tempfile.TemporaryDirectory() as tmp:
+            jax.profiler.start_trace(tmp, create_perfetto_trace=True)
+            try:
+                for _ in range(repeats):
+                    jax.block_until_ready(compiled(q, qd, qdd))
+            finally:
+                jax.profiler.stop_trace()
+            traces = glob.glob(f"{tmp}/**/perfetto_trace.json.gz", recursive=True)
+            if not traces:
+                raise RuntimeError("kernel_profile: the profiler wrote no perfetto trace")
+            with gzip.open(traces[0]) as fh:
+                trace = json.load(fh)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    total = collections.Counter()
+    count = collections.Counter()
+    for e in events:
+        op = (e.get("args") or {}).get("hlo_op")
+        if e.get("ph") != "X" or op not in ops:
+            continue
+        opcode, op_name = ops[op]
+        key = (_scope(op_name), _op_class(op, opcode))
+        total[key] += e.get("dur", 0.0)
+        count[key] += 1
+    if not total:
+        raise RuntimeError(f"kernel_profile: no thunk of {kernel}'s program in the trace")
+    all_us = sum(total.values())
+    name, what = KERNELS[kernel]
+    ranked = total.most_common()
+    if len(ranked) > top:
+        rest = ranked[top:]
+        ranked = ranked[:top] + [(("(rest)", "-"), sum(us for _, us in rest))]
+        count[("(rest)", "-")] = sum(count[key] for key, _ in rest)
+    rows = []
+    for (scope, kind), us in ranked:
+        rows.append(
+            dict(
+                part="profile",
+                kernel=name,
+                impl=f"rcm_jax {what} (jit+vmap)",
+                batch=n,
+                dtype=str(jnp.dtype(dtype)),
+                scope=scope,
+                op=kind,
+                thunks=count[(scope, kind)] // repeats,
+                us_per_batch=us / repeats,
+                share=us / all_us,
+            )
+        )
+    return rows
+
+
 def _flops(lowered) -> float | None:
     """XLA's flop count of a lowered program (its cost analysis; None where not reported)."""
     try:
@@ -320,7 +432,7 @@ def format_table(rows: list[dict]) -> list[str]:
     ]
 
 
-PARTS = ("rollout", "grad", "memory", "kernels", "reference", "compile")
+PARTS = ("rollout", "grad", "memory", "kernels", "reference", "compile", "profile")
 
 
 def _ints(text: str, name: str) -> list[int]:
@@ -408,6 +520,11 @@ def run_bench(args, log=print, partial=None) -> list[str]:
                     n, args.duration, cpu_count(), repeats=max(1, args.repeats - 1), check=True
                 ),
             )
+    if "profile" in parts:
+        for n in _ints(args.kernel_sizes, "--kernel-sizes"):
+            for k in ("rnea", "crba"):
+                for row in kernel_profile(k, n, x64=True, repeats=args.repeats):
+                    add("profile", row)
     if "compile" in parts:
         for row in time_to_first_result():
             add("compile", row)

@@ -131,3 +131,28 @@ def test_random_states_lie_within_the_joint_limits():
     p = lwr4plus()
     assert q.shape == qd.shape == qdd.shape == (500, 7)
     assert np.all(q >= np.asarray(p.q_min)) and np.all(q <= np.asarray(p.q_max))
+
+
+def test_kernel_profile_maps_thunks_to_named_scopes():
+    """The profile's shares come from a real trace: they sum to one over the rows, and the
+    forward kinematics inside `rnea` shows up under its own named scope."""
+    rows = bench.kernel_profile("rnea", 16, x64=True, repeats=1, top=50)
+    assert sum(r["share"] for r in rows) == pytest.approx(1.0)
+    assert all(r["us_per_batch"] > 0 and r["thunks"] >= 1 for r in rows)
+    scopes = {r["scope"] for r in rows}
+    assert "rnea/forward_kinematics" in scopes
+    assert all(r["op"] for r in rows)
+
+
+def test_hlo_op_table_reads_opcode_and_scope():
+    text = (
+        '  %dot.4 = f64[7,16,3,3]{3,2,1,0} dot(%a, %b), lhs_batch_dims={0,1}, '
+        'metadata={op_name="jit(<lambda>)/vmap(rnea)/forward_kinematics/dot_general" x=1}\n'
+        "  ROOT %t = (f64[3]{0}, f64[3]{0}) tuple(%x, %y)\n"
+    )
+    ops = bench._hlo_ops(text)
+    assert ops["dot.4"] == ("dot", "jit(<lambda>)/vmap(rnea)/forward_kinematics/dot_general")
+    assert ops["t"] == ("tuple", "")
+    assert bench._scope(ops["dot.4"][1]) == "rnea/forward_kinematics"
+    assert bench._op_class("dot.4", "dot") == "dot_general"
+    assert bench._op_class("bitcast_concatenate_fusion.1", "fusion") == "concatenate (stack)"
