@@ -155,6 +155,25 @@ def _cmd_consistent(args) -> int:
     return 0
 
 
+def matmul_precision():
+    """The context every command runs in: float32 matrix products at full float32 precision.
+
+    XLA's default on NVIDIA GPUs runs float32 dots in TF32 (10-bit mantissa). Measured on an
+    H100 (`results/bench/gpu.md`): the bench rollout, 1 s at batch 1024, then ends 2.4e-4 rad
+    from the float64 CPU reference, against 4.8e-6 rad at full precision, for the same throughput.
+    On the CPU the setting changes nothing. JAX_DEFAULT_MATMUL_PRECISION, when set, wins. Code
+    that imports rcm_jax's functions into its own jit can do the same with
+    `jax.default_matmul_precision("highest")`."""
+    import contextlib
+    import os
+
+    import jax
+
+    if os.environ.get("JAX_DEFAULT_MATMUL_PRECISION"):
+        return contextlib.nullcontext()
+    return jax.default_matmul_precision("highest")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="rcm-jax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -240,7 +259,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)[1:]
     try:
-        return args.func(args)
+        with matmul_precision():
+            return args.func(args)
     except (ValueError, FileNotFoundError) as err:
         print(f"rcm-jax {args.command}: error: {err}", file=sys.stderr)
         return 2

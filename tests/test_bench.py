@@ -146,7 +146,7 @@ def test_kernel_profile_maps_thunks_to_named_scopes():
 
 def test_hlo_op_table_reads_opcode_and_scope():
     text = (
-        '  %dot.4 = f64[7,16,3,3]{3,2,1,0} dot(%a, %b), lhs_batch_dims={0,1}, '
+        "  %dot.4 = f64[7,16,3,3]{3,2,1,0} dot(%a, %b), lhs_batch_dims={0,1}, "
         'metadata={op_name="jit(<lambda>)/vmap(rnea)/forward_kinematics/dot_general" x=1}\n'
         "  ROOT %t = (f64[3]{0}, f64[3]{0}) tuple(%x, %y)\n"
     )
