@@ -231,7 +231,7 @@ def main(argv=None) -> int:
     p.set_defaults(func=_cmd_plot)
 
     p = sub.add_parser("bench", help="throughputs side by side (see rcm_jax.bench)")
-    p.add_argument("--parts", default="rollout,grad,memory,kernels,reference,compile")
+    p.add_argument("--parts", default="rollout,grad,memory,kernels,profile,reference,compile")
     p.add_argument("--backends", default="model,mjx")
     p.add_argument("--sizes", default="1,64,1024", help="batch sizes of the model backend")
     p.add_argument("--mjx-sizes", default="1,64,1024", help="batch sizes of the mjx backend")
