@@ -221,15 +221,20 @@ def _kernel_fns(params):
     }
 
 
-def kernel_throughput(kernel: str, n: int, x64: bool = True, repeats: int = 5) -> dict:
-    """rcm_jax's `kernel` vmapped over n states, jitted; calls (arm evaluations) per second."""
+def _kernel_program(kernel: str, n: int, x64: bool):
+    """`kernel` jitted and vmapped over n states, the states (bench_ref.random_states) and the
+    dtype. Call inside `jax.enable_x64(x64)`, so the parameters take that context's dtype."""
     from rcm_jax.params import lwr4plus
 
+    dtype = jnp.float64 if x64 else jnp.float32
+    fn = jax.jit(jax.vmap(_kernel_fns(lwr4plus())[kernel]))
+    return fn, tuple(jnp.asarray(x, dtype) for x in random_states(n)), dtype
+
+
+def kernel_throughput(kernel: str, n: int, x64: bool = True, repeats: int = 5) -> dict:
+    """rcm_jax's `kernel` vmapped over n states, jitted; calls (arm evaluations) per second."""
     with jax.enable_x64(x64):
-        dtype = jnp.float64 if x64 else jnp.float32
-        params = lwr4plus()  # in the default dtype of the context
-        fn = jax.jit(jax.vmap(_kernel_fns(params)[kernel]))
-        q, qd, qdd = (jnp.asarray(x, dtype) for x in random_states(n))
+        fn, (q, qd, qdd), dtype = _kernel_program(kernel, n, x64)
         first, run, _ = timed(fn, q, qd, qdd, repeats=repeats)
         flops = _flops(fn.lower(q, qd, qdd))
     name, what = KERNELS[kernel]
@@ -291,13 +296,8 @@ def kernel_profile(kernel: str, n: int, x64: bool = True, repeats: int = 3, top:
     `repeats` calls; every thunk is mapped to its HLO instruction, and the time is summed by
     (named scope, kind of op). Thunks of one call can overlap on several threads, so shares are
     of the summed thunk time, not of wall time. Rows: the `top` largest, then the rest."""
-    from rcm_jax.params import lwr4plus
-
     with jax.enable_x64(x64):
-        dtype = jnp.float64 if x64 else jnp.float32
-        params = lwr4plus()
-        fn = jax.jit(jax.vmap(_kernel_fns(params)[kernel]))
-        q, qd, qdd = (jnp.asarray(x, dtype) for x in random_states(n))
+        fn, (q, qd, qdd), dtype = _kernel_program(kernel, n, x64)
         compiled = fn.lower(q, qd, qdd).compile()
         ops = _hlo_ops(compiled.as_text())
         jax.block_until_ready(compiled(q, qd, qdd))
