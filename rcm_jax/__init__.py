@@ -3,6 +3,8 @@
 Pure functions take the arm parameters first and work on one arm; batch with `jax.vmap`.
 """
 
+# first: XLA reads its flags when it starts
+from rcm_jax._xla_flags import XLA_CPU_FLAG
 from rcm_jax.dynamics import (
     beta,
     coriolis_matrix,
@@ -51,6 +53,7 @@ from rcm_jax.rcm import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "XLA_CPU_FLAG",
     "ArmParams",
     "ControlOptions",
     "KinematicLog",

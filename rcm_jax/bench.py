@@ -13,6 +13,10 @@ reported as such), with its batch size, dtype and device. Parts:
   compile   time to the first result of the demo rollout
   profile   where the time of the rnea and CRBA kernels goes: JAX's profiler trace, each XLA
             thunk mapped to its HLO op and named scope (the "why" of the kernel rows)
+  rollout-profile
+            the same for one control step of the closed loop, each backend at its largest batch:
+            wall and device time per step, kernels per step, XLA's bytes and flops of a step
+            (the "why" of the rollout rows)
 
 An env-step is one member advanced by one control period (1 ms), whatever the substeps.
 """
@@ -288,7 +292,75 @@ def _scope(op_name: str) -> str:
     forward_kinematics'."""
     parts = op_name.split("/")[1:-1]
     parts = [re.sub(r"^(vmap|jvp|transpose)\((.*)\)$", r"\2", x) for x in parts]
-    return "/".join(x for x in parts if x) or "-"
+    loop = ("while", "body", "cond", "closed_call", "checkpoint", "remat", "rematted_computation")
+    return "/".join(x for x in parts if x and x not in loop) or "-"
+
+
+def _trace(compiled, args, repeats: int) -> tuple[list[dict], dict]:
+    """JAX's profiler trace of `repeats` calls of `compiled(*args)` (after one untimed call):
+    (complete events, {pid: process name})."""
+    jax.block_until_ready(compiled(*args))
+    with tempfile.TemporaryDirectory() as tmp:
+        jax.profiler.start_trace(tmp, create_perfetto_trace=True)
+        try:
+            for _ in range(repeats):
+                jax.block_until_ready(compiled(*args))
+        finally:
+            jax.profiler.stop_trace()
+        traces = glob.glob(f"{tmp}/**/perfetto_trace.json.gz", recursive=True)
+        if not traces:
+            raise RuntimeError("bench profile: the profiler wrote no perfetto trace")
+        with gzip.open(traces[0]) as fh:
+            trace = json.load(fh)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    pids = {
+        e.get("pid"): str((e.get("args") or {}).get("name", ""))
+        for e in events
+        if e.get("ph") == "M" and e.get("name") == "process_name"
+    }
+    return [e for e in events if e.get("ph") == "X"], pids
+
+
+def _device_events(events, pids, ops) -> list[tuple[str, float]]:
+    """(HLO instruction or event name, duration us) of the work the device did: on a GPU every
+    event on a GPU stream (kernels, copies; a kernel is named by its HLO op, or by the fusion
+    whose name it carries), on the CPU the thunks of the program's HLO instructions."""
+    gpu = jax.default_backend() == "gpu"
+    out = []
+    for e in events:
+        args = e.get("args") or {}
+        name = args.get("hlo_op") or e.get("name", "")
+        if gpu:
+            if "GPU" not in pids.get(e.get("pid"), ""):
+                continue
+        elif name not in ops:
+            continue
+        out.append((name, float(e.get("dur", 0.0))))
+    return out
+
+
+def _by_scope(device_events, ops):
+    """{(named scope, kind of op): (summed us, events)} of `_device_events`."""
+    total = collections.Counter()
+    count = collections.Counter()
+    for name, us in device_events:
+        if name in ops:
+            opcode, op_name = ops[name]
+            key = (_scope(op_name), _op_class(name, opcode))
+        else:  # a copy or an event XLA did not name after an instruction
+            key = ("-", re.sub(r"[\s_]*\d+$", "", name)[:40] or "?")
+        total[key] += us
+        count[key] += 1
+    return total, count
+
+
+def _top(total, count, top):
+    ranked = total.most_common()
+    if len(ranked) > top:
+        rest = ranked[top:]
+        ranked = ranked[:top] + [(("(rest)", "-"), sum(us for _, us in rest))]
+        count[("(rest)", "-")] = sum(count[key] for key, _ in rest)
+    return ranked
 
 
 def kernel_profile(kernel: str, n: int, x64: bool = True, repeats: int = 3, top: int = 8):
@@ -297,44 +369,17 @@ def kernel_profile(kernel: str, n: int, x64: bool = True, repeats: int = 3, top:
     (named scope, kind of op). Thunks of one call can overlap on several threads, so shares are
     of the summed thunk time, not of wall time. Rows: the `top` largest, then the rest."""
     with jax.enable_x64(x64):
-        fn, (q, qd, qdd), dtype = _kernel_program(kernel, n, x64)
-        compiled = fn.lower(q, qd, qdd).compile()
+        fn, states, dtype = _kernel_program(kernel, n, x64)
+        compiled = fn.lower(*states).compile()
         ops = _hlo_ops(compiled.as_text())
-        jax.block_until_ready(compiled(q, qd, qdd))
-        with tempfile.TemporaryDirectory() as tmp:
-            jax.profiler.start_trace(tmp, create_perfetto_trace=True)
-            try:
-                for _ in range(repeats):
-                    jax.block_until_ready(compiled(q, qd, qdd))
-            finally:
-                jax.profiler.stop_trace()
-            traces = glob.glob(f"{tmp}/**/perfetto_trace.json.gz", recursive=True)
-            if not traces:
-                raise RuntimeError("kernel_profile: the profiler wrote no perfetto trace")
-            with gzip.open(traces[0]) as fh:
-                trace = json.load(fh)
-    events = trace["traceEvents"] if isinstance(trace, dict) else trace
-    total = collections.Counter()
-    count = collections.Counter()
-    for e in events:
-        op = (e.get("args") or {}).get("hlo_op")
-        if e.get("ph") != "X" or op not in ops:
-            continue
-        opcode, op_name = ops[op]
-        key = (_scope(op_name), _op_class(op, opcode))
-        total[key] += e.get("dur", 0.0)
-        count[key] += 1
+        events, pids = _trace(compiled, states, repeats)
+    total, count = _by_scope(_device_events(events, pids, ops), ops)
     if not total:
         raise RuntimeError(f"kernel_profile: no thunk of {kernel}'s program in the trace")
     all_us = sum(total.values())
     name, what = KERNELS[kernel]
-    ranked = total.most_common()
-    if len(ranked) > top:
-        rest = ranked[top:]
-        ranked = ranked[:top] + [(("(rest)", "-"), sum(us for _, us in rest))]
-        count[("(rest)", "-")] = sum(count[key] for key, _ in rest)
     rows = []
-    for (scope, kind), us in ranked:
+    for (scope, kind), us in _top(total, count, top):
         rows.append(
             dict(
                 part="profile",
@@ -347,6 +392,88 @@ def kernel_profile(kernel: str, n: int, x64: bool = True, repeats: int = 3, top:
                 thunks=count[(scope, kind)] // repeats,
                 us_per_batch=us / repeats,
                 share=us / all_us,
+            )
+        )
+    return rows
+
+
+def _step_cost(backend: str, n: int) -> tuple[float | None, float | None]:
+    """XLA's (flops, bytes accessed) per member of one control step compiled on its own, vmapped
+    over n members (a rollout's loop body; XLA's cost analysis does not count loop trips)."""
+    from rcm_jax import sim
+
+    batch = thesis_members(n, 0.01, backend)
+    nominal, consistent, mjx_base = sim._inputs(batch, None)
+
+    def init(sc):
+        return sim.init_state(sim.models_for(nominal, consistent, mjx_base, sc), sc)
+
+    def step(sc, s):
+        return sim.control_step(sim.models_for(nominal, consistent, mjx_base, sc), sc, s)
+
+    states = jax.jit(jax.vmap(init))(batch)
+    try:
+        cost = jax.jit(jax.vmap(step)).lower(batch, states).compile().cost_analysis()
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return None, None
+    cost = cost[0] if isinstance(cost, list) else cost
+    if not cost:
+        return None, None
+    flops, nbytes = cost.get("flops"), cost.get("bytes accessed")
+    return (None if flops is None else flops / n), (None if nbytes is None else nbytes / n)
+
+
+def rollout_profile(backend: str, n: int, steps: int = 100, top: int = 12) -> list[dict]:
+    """Where one control step of the closed loop spends its time: JAX's profiler trace of one
+    rollout of `steps` control periods over n thesis members. The first row sums it up: wall
+    time per step, device time per step (GPU kernels and copies, or CPU thunks summed over
+    threads), kernels launched per step, and XLA's flops and bytes per member of one step
+    compiled alone (with the bandwidth those bytes would need at the measured device time). The
+    other rows split the device time by (named scope, kind of op)."""
+    from rcm_jax import sim
+
+    batch = thesis_members(n, steps * 1e-3, backend)
+    args = (*sim._inputs(batch, None), batch)  # the program `sim.simulate_batch` runs
+    compiled = sim._run_batch_jit.lower(*args, False).compile()
+    ops = _hlo_ops(compiled.as_text())
+    _, wall, _ = timed(compiled, *args, repeats=1)
+    events, pids = _trace(compiled, args, repeats=1)
+    dev = _device_events(events, pids, ops)
+    if not dev:
+        raise RuntimeError(f"rollout_profile: no device work of the {backend} rollout in the trace")
+    total, count = _by_scope(dev, ops)
+    n_steps = batch.n_steps
+    dev_us = sum(us for _, us in dev) / n_steps
+    flops, nbytes = _step_cost(backend, n)
+    rows = [
+        dict(
+            part="rollout profile",
+            backend=backend,
+            batch=n,
+            steps=n_steps,
+            scope="(one control step)",
+            op="all",
+            kernels_per_step=len(dev) / n_steps,
+            wall_us_per_step=wall * 1e6 / n_steps,
+            device_us_per_step=dev_us,
+            share=1.0,
+            step_flops_per_member=flops,
+            step_bytes_per_member=nbytes,
+            GB_per_s_needed=None if nbytes is None else nbytes * n / (dev_us * 1e3),
+        )
+    ]
+    for (scope, kind), us in _top(total, count, top):
+        rows.append(
+            dict(
+                part="rollout profile",
+                backend=backend,
+                batch=n,
+                steps=n_steps,
+                scope=scope,
+                op=kind,
+                kernels_per_step=count[(scope, kind)] / n_steps,
+                device_us_per_step=us / n_steps,
+                share=us / sum(total.values()),
             )
         )
     return rows
@@ -432,7 +559,16 @@ def format_table(rows: list[dict]) -> list[str]:
     ]
 
 
-PARTS = ("rollout", "grad", "memory", "kernels", "reference", "compile", "profile")
+PARTS = (
+    "rollout",
+    "grad",
+    "memory",
+    "kernels",
+    "reference",
+    "compile",
+    "profile",
+    "rollout-profile",
+)
 
 
 def _ints(text: str, name: str) -> list[int]:
@@ -525,6 +661,11 @@ def run_bench(args, log=print, partial=None) -> list[str]:
             for k in ("rnea", "crba"):
                 for row in kernel_profile(k, n, x64=True, repeats=args.repeats):
                     add("profile", row)
+    if "rollout-profile" in parts:
+        for b in backends:
+            n = max(_ints(args.sizes if b == "model" else args.mjx_sizes, "--sizes"))
+            for row in rollout_profile(b, n, args.profile_steps):
+                add("rollout profile", row)
     if "compile" in parts:
         for row in time_to_first_result():
             add("compile", row)

@@ -231,7 +231,10 @@ def main(argv=None) -> int:
     p.set_defaults(func=_cmd_plot)
 
     p = sub.add_parser("bench", help="throughputs side by side (see rcm_jax.bench)")
-    p.add_argument("--parts", default="rollout,grad,memory,kernels,profile,reference,compile")
+    p.add_argument(
+        "--parts",
+        default="rollout,grad,memory,kernels,profile,rollout-profile,reference,compile",
+    )
     p.add_argument("--backends", default="model,mjx")
     p.add_argument("--sizes", default="1,64,1024", help="batch sizes of the model backend")
     p.add_argument("--mjx-sizes", default="1,64,1024", help="batch sizes of the mjx backend")
@@ -244,6 +247,9 @@ def main(argv=None) -> int:
     p.add_argument("--mem-duration", type=float, default=10.0, help="s of the memory part")
     p.add_argument("--kernel-sizes", default="1024", help="batch sizes of the kernel part")
     p.add_argument("--ref-sizes", default="64", help="members of the CPU reference loop")
+    p.add_argument(
+        "--profile-steps", type=int, default=100, help="control steps of the rollout profile"
+    )
     p.add_argument("--repeats", type=int, default=3, help="timed calls per figure (median)")
     p.add_argument("--out", default=None, help="write the report here (markdown)")
     p.set_defaults(func=_cmd_bench)

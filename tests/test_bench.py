@@ -144,6 +144,22 @@ def test_kernel_profile_maps_thunks_to_named_scopes():
     assert all(r["op"] for r in rows)
 
 
+def test_rollout_profile_splits_a_control_step():
+    """The rollout profile's first row sums up a step; the other rows split its device time
+    (summing back to it) over the loop's named scopes, without the loop's own scope names."""
+    rows = bench.rollout_profile("model", 4, steps=20, top=40)
+    head, parts = rows[0], rows[1:]
+    assert head["scope"] == "(one control step)" and head["steps"] == 20
+    assert head["kernels_per_step"] >= 1 and head["wall_us_per_step"] > 0
+    assert head["step_flops_per_member"] > 1e3 and head["step_bytes_per_member"] > 1e3
+    assert sum(r["device_us_per_step"] for r in parts) == pytest.approx(head["device_us_per_step"])
+    assert sum(r["share"] for r in parts) == pytest.approx(1.0)
+    scopes = {r["scope"] for r in parts}
+    assert any(s.startswith("momentum_observer") for s in scopes)
+    assert any(s.startswith("rcm_control") for s in scopes)
+    assert not any(s.split("/")[0] in ("while", "body", "closed_call") for s in scopes)
+
+
 def test_hlo_op_table_reads_opcode_and_scope():
     text = (
         "  %dot.4 = f64[7,16,3,3]{3,2,1,0} dot(%a, %b), lhs_batch_dims={0,1}, "

@@ -483,15 +483,16 @@ def test_force_estimate_is_finite_at_the_singular_start(short, backend):
 @pytest.mark.parametrize("name", ["constant", "square"])
 def test_batch_equals_solo_runs(main, solo, name):
     got, want = main.tr(name), solo[name]
-    # One vmapped program against one unbatched program: XLA may fuse differently, so float32
-    # rounding may differ; measured bitwise equal here.
-    for field in ("q", "qd", "e_rcm", "trocar_ref"):
+    # One vmapped program against one unbatched program: XLA fuses them differently, so float32
+    # rounding differs, and the wrist (inertia ~1e-3 kg m^2, smoothed Coulomb friction near zero
+    # velocity) amplifies it. Measured for 'square' over 5 s (2-core CPU, jaxlib 0.10.2, CPU
+    # fusion emitters off): q 4.8e-7 rad, qd 3.2e-5 rad/s, tau_cmd 1.3e-3 N*m (of 37), f_hat
+    # 3.3e-6 N. A batching error (members mixed, an axis broadcast) would be O(1).
+    tol = {"q": 1e-5, "qd": 3e-4, "e_rcm": 1e-6, "trocar_ref": 1e-6}
+    tol |= {"f_hat": 1e-4, "residual": 1e-4, "tau_cmd": 1e-2}
+    for field, atol in tol.items():
         np.testing.assert_allclose(
-            getattr(got, field), getattr(want, field), rtol=0, atol=1e-6, err_msg=field
-        )
-    for field in ("f_hat", "residual", "tau_cmd"):
-        np.testing.assert_allclose(
-            getattr(got, field), getattr(want, field), rtol=0, atol=1e-4, err_msg=field
+            getattr(got, field), getattr(want, field), rtol=0, atol=atol, err_msg=field
         )
 
 
