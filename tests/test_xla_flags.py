@@ -30,10 +30,19 @@ def test_user_flags_are_kept_and_extended(monkeypatch):
     )
 
 
+def test_a_flag_the_user_named_is_left_alone(monkeypatch):
+    monkeypatch.delenv("RCM_JAX_NO_XLA_FLAGS", raising=False)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
+    assert _xla_flags._xla_cpu_flags()
+    flags = os.environ["XLA_FLAGS"].split()
+    assert flags[0] == "--xla_cpu_use_fusion_emitters=true"
+    assert flags[1:] == list(_xla_flags.XLA_CPU_FLAGS[1:])
+
+
 @pytest.mark.parametrize(
     "env",
     [
-        {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"},
+        {"XLA_FLAGS": " ".join(f.replace("false", "true") for f in _xla_flags.XLA_CPU_FLAGS)},
         {"XLA_FLAGS": "", "RCM_JAX_NO_XLA_FLAGS": "1"},
     ],
 )
@@ -45,7 +54,7 @@ def test_an_explicit_choice_wins(monkeypatch, env):
     assert os.environ["XLA_FLAGS"] == env["XLA_FLAGS"]
 
 
-@pytest.mark.parametrize("version", ["0.9.1", "0.12.0", "1.0.0"])
+@pytest.mark.parametrize("version", ["0.9.1", "0.11.2", "0.12.0", "1.0.0"])
 def test_unmeasured_jaxlib_gets_no_flag(monkeypatch, version):
     """XLA aborts on a flag it does not know: only the measured jaxlib versions get it."""
     monkeypatch.delenv("RCM_JAX_NO_XLA_FLAGS", raising=False)
