@@ -296,10 +296,11 @@ def _scope(op_name: str) -> str:
     return "/".join(x for x in parts if x and x not in loop) or "-"
 
 
-def _trace(compiled, args, repeats: int) -> tuple[list[dict], dict]:
-    """JAX's profiler trace of `repeats` calls of `compiled(*args)` (after one untimed call):
-    (complete events, {pid: process name})."""
-    jax.block_until_ready(compiled(*args))
+def _trace(compiled, args, repeats: int, warm: bool = False) -> tuple[list[dict], dict]:
+    """JAX's profiler trace of `repeats` calls of `compiled(*args)` (after one untimed call,
+    unless `warm`: it has run already): (complete events, {pid: process name})."""
+    if not warm:
+        jax.block_until_ready(compiled(*args))
     with tempfile.TemporaryDirectory() as tmp:
         jax.profiler.start_trace(tmp, create_perfetto_trace=True)
         try:
@@ -403,23 +404,16 @@ def _step_cost(backend: str, n: int) -> tuple[float | None, float | None]:
     from rcm_jax import sim
 
     batch = thesis_members(n, 0.01, backend)
-    nominal, consistent, mjx_base = sim._inputs(batch, None)
+    inputs = sim._inputs(batch, None)
 
     def init(sc):
-        return sim.init_state(sim.models_for(nominal, consistent, mjx_base, sc), sc)
+        return sim.init_state(sim.models_for(*inputs, sc), sc)
 
     def step(sc, s):
-        return sim.control_step(sim.models_for(nominal, consistent, mjx_base, sc), sc, s)
+        return sim.control_step(sim.models_for(*inputs, sc), sc, s)
 
-    states = jax.jit(jax.vmap(init))(batch)
-    try:
-        cost = jax.jit(jax.vmap(step)).lower(batch, states).compile().cost_analysis()
-    except Exception:  # noqa: BLE001 - not every backend reports it
-        return None, None
-    cost = cost[0] if isinstance(cost, list) else cost
-    if not cost:
-        return None, None
-    flops, nbytes = cost.get("flops"), cost.get("bytes accessed")
+    compiled = jax.jit(jax.vmap(step)).lower(batch, jax.jit(jax.vmap(init))(batch)).compile()
+    flops, nbytes = _cost(compiled, "flops"), _cost(compiled, "bytes accessed")
     return (None if flops is None else flops / n), (None if nbytes is None else nbytes / n)
 
 
@@ -437,7 +431,7 @@ def rollout_profile(backend: str, n: int, steps: int = 100, top: int = 12) -> li
     compiled = sim._run_batch_jit.lower(*args, False).compile()
     ops = _hlo_ops(compiled.as_text())
     _, wall, _ = timed(compiled, *args, repeats=1)
-    events, pids = _trace(compiled, args, repeats=1)
+    events, pids = _trace(compiled, args, repeats=1, warm=True)  # `timed` ran it
     dev = _device_events(events, pids, ops)
     if not dev:
         raise RuntimeError(f"rollout_profile: no device work of the {backend} rollout in the trace")
@@ -479,15 +473,21 @@ def rollout_profile(backend: str, n: int, steps: int = 100, top: int = 12) -> li
     return rows
 
 
-def _flops(lowered) -> float | None:
-    """XLA's flop count of a lowered program (its cost analysis; None where not reported)."""
+def _cost(program, key: str) -> float | None:
+    """`key` ("flops", "bytes accessed") of a lowered or compiled program's XLA cost analysis;
+    None where not reported."""
     try:
-        cost = lowered.cost_analysis()
+        cost = program.cost_analysis()
     except Exception:  # noqa: BLE001 - not every backend reports it
         return None
     if isinstance(cost, list):
         cost = cost[0] if cost else None
-    return None if not cost or "flops" not in cost else float(cost["flops"])
+    return None if not cost or key not in cost else float(cost[key])
+
+
+def _flops(lowered) -> float | None:
+    """XLA's flop count of a lowered program (None where not reported)."""
+    return _cost(lowered, "flops")
 
 
 _COMPILE_SNIPPET = """
