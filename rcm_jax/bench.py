@@ -314,12 +314,39 @@ def _trace(compiled, args, repeats: int, warm: bool = False) -> tuple[list[dict]
         with gzip.open(traces[0]) as fh:
             trace = json.load(fh)
     events = trace["traceEvents"] if isinstance(trace, dict) else trace
-    pids = {
-        e.get("pid"): str((e.get("args") or {}).get("name", ""))
-        for e in events
-        if e.get("ph") == "M" and e.get("name") == "process_name"
-    }
-    return [e for e in events if e.get("ph") == "X"], pids
+    names = {"process_name": {}, "thread_name": {}}
+    for e in events:
+        if e.get("ph") == "M" and e.get("name") in names:
+            key = e.get("pid") if e["name"] == "process_name" else (e.get("pid"), e.get("tid"))
+            names[e["name"]][key] = str((e.get("args") or {}).get("name", ""))
+    pids = names["process_name"]
+    keep = _device_threads(pids, names["thread_name"])
+    complete = [e for e in events if e.get("ph") == "X"]
+    if keep is not None:
+        complete = [e for e in complete if (e.get("pid"), e.get("tid")) in keep]
+    return complete, pids
+
+
+# Lines a GPU trace derives from the stream events (one event per module, op, step or scope):
+# summing them with the streams would count the same time twice.
+_DERIVED_LINES = ("XLA Modules", "XLA Ops", "Steps", "TensorFlow", "Framework", "Source", "Launch")
+
+
+def _device_threads(pids: dict, threads: dict) -> set | None:
+    """(pid, tid) of the GPU's stream lines (kernels, copies) in a trace, or None on a trace
+    with no GPU process (the CPU: keep everything, `_device_events` picks the thunks). Lines
+    named "Stream ..." where there are any, else every line of a GPU process but the derived ones
+    (None too where the GPU's lines are not named)."""
+    gpu = {pid for pid, name in pids.items() if "GPU" in name}
+    if not gpu:
+        return None
+    lines = {key: name for key, name in threads.items() if key[0] in gpu}
+    if not lines:  # no line named: keep every event (`_device_events` keeps the GPU's)
+        return None
+    streams = {key for key, name in lines.items() if name.startswith("Stream")}
+    if streams:
+        return streams
+    return {key for key, name in lines.items() if not name.startswith(_DERIVED_LINES)}
 
 
 def _device_events(events, pids, ops) -> list[tuple[str, float]]:

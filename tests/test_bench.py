@@ -172,3 +172,26 @@ def test_hlo_op_table_reads_opcode_and_scope():
     assert bench._scope(ops["dot.4"][1]) == "rnea/forward_kinematics"
     assert bench._op_class("dot.4", "dot") == "dot_general"
     assert bench._op_class("bitcast_concatenate_fusion.1", "fusion") == "concatenate (stack)"
+
+
+def test_gpu_trace_keeps_the_stream_lines_only():
+    """On a GPU trace the time is summed over the stream lines (kernels, copies), not over the
+    lines derived from them (one event per XLA module or op), which would count it twice."""
+    pids = {1: "/host:CPU", 7: "/device:GPU:0"}
+    threads = {
+        (1, 1): "python",
+        (7, 10): "Stream #13(Kernel)",
+        (7, 11): "Stream #14(MemcpyH2D)",
+        (7, 12): "XLA Modules",
+        (7, 13): "XLA Ops",
+    }
+    assert bench._device_threads(pids, threads) == {(7, 10), (7, 11)}
+    unnamed_streams = {
+        (7, 10): "cuda 0",
+        (7, 12): "XLA Modules",
+        (7, 13): "XLA Ops",
+        (7, 14): "Steps",
+    }
+    assert bench._device_threads(pids, unnamed_streams) == {(7, 10)}
+    assert bench._device_threads(pids, {(1, 1): "python"}) is None  # GPU lines not named
+    assert bench._device_threads({1: "/host:CPU"}, threads) is None  # a CPU trace
