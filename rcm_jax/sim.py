@@ -419,7 +419,24 @@ def base_mjx_model():
     return _base_mjx_model(str(jnp.zeros(()).dtype))
 
 
-@functools.lru_cache(maxsize=2)
+def _constant_cache(maxsize: int):
+    """`functools.lru_cache` for builders of constant arrays. The body runs eagerly even when the
+    first call comes from inside someone's `jax.jit` (`jax.ensure_compile_time_eval`): the cache
+    then holds arrays, never that trace's tracers, which a later trace would find leaked."""
+
+    def wrap(build):
+        @functools.lru_cache(maxsize=maxsize)
+        @functools.wraps(build)
+        def cached(*args):
+            with jax.ensure_compile_time_eval():
+                return build(*args)
+
+        return cached
+
+    return wrap
+
+
+@_constant_cache(maxsize=2)
 def _base_mjx_model(dtype_name: str):
     from mujoco import mjx
 
@@ -428,7 +445,7 @@ def _base_mjx_model(dtype_name: str):
     return mjx.put_model(load_model(constraint_free=True), impl="jax")
 
 
-@functools.lru_cache(maxsize=8)
+@_constant_cache(maxsize=8)
 def _consistent(dtype_name: str):
     from rcm_jax.mjcf import read_inertials
 
@@ -450,7 +467,7 @@ _run_jit = jax.jit(_run, static_argnums=4)
 _run_batch_jit = jax.jit(jax.vmap(_run, in_axes=(None, None, None, 0, None)), static_argnums=4)
 
 
-@functools.lru_cache(maxsize=4)
+@_constant_cache(maxsize=4)
 def _default_params(dtype_name: str) -> ArmParams:
     from rcm_jax.params import lwr4plus
 

@@ -519,3 +519,23 @@ def test_diverging_member_is_flagged_and_isolated(main, solo):
     mean = float(metrics.summarize(vals, main.metrics.diverged))
     assert mean == pytest.approx(float(np.mean(vals[others])), rel=1e-5)
     assert np.isnan(float(metrics.summarize(vals, np.zeros_like(main.metrics.diverged))))
+
+
+# ----------------------------------------------------------------------------------------------
+# (10) the pure functions inside someone else's jit
+
+
+def test_simulate_batch_under_an_outer_jit_traces_again_for_new_shapes():
+    """`jax.jit(sim.simulate_batch)` is retraced for each batch size. The constants that
+    `simulate_batch` caches (default and consistent parameters, the MJX model) are built on the
+    first call, which here happens inside the outer trace: the cache must hold arrays, not that
+    trace's tracers, or the second trace fails with UnexpectedTracerError."""
+    for cached in (sim._default_params, sim._consistent, sim._base_mjx_model):
+        cached.cache_clear()
+    sc = _scenario(timing={"duration": 0.005, "log_every": 1}, **_force("constant", t_on=0.0))
+    run = jax.jit(sim.simulate_batch)
+    two = run(sim.tile(sc, 2))
+    three = run(sim.tile(sc, 3))
+    assert two.q.shape == (2, 5, 7) and three.q.shape == (3, 5, 7)
+    assert np.all(np.isfinite(np.asarray(three.f_hat)))
+    np.testing.assert_allclose(np.asarray(three.q[:2]), np.asarray(two.q), rtol=0, atol=1e-6)
