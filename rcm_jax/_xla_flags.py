@@ -4,7 +4,8 @@ import os
 
 # XLA's CPU backend flags that rcm_jax sets (see `_xla_cpu_flags`), and the jaxlib versions they
 # were measured with: XLA aborts the process on a flag it does not know, so no other version
-# gets them.
+# gets them. jaxlib 0.11.2 (the GPU machine's, 2026-12-15) aborts on the first ("Unknown flag in
+# XLA_FLAGS") and knows the second; whether 0.11 still needs the second was not measured.
 XLA_CPU_FLAGS = (
     "--xla_cpu_use_fusion_emitters=false",
     "--xla_cpu_enable_concurrency_optimized_scheduler=false",

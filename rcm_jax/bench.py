@@ -292,7 +292,10 @@ def _scope(op_name: str) -> str:
     forward_kinematics'."""
     parts = op_name.split("/")[1:-1]
     parts = [re.sub(r"^(vmap|jvp|transpose)\((.*)\)$", r"\2", x) for x in parts]
-    loop = ("while", "body", "cond", "closed_call", "checkpoint", "remat", "rematted_computation")
+    loop = (
+        *("while", "body", "cond", "closed_call", "checkpoint", "remat", "rematted_computation"),
+        "eval_jaxpr",  # the GPU's names for the scan body's (and remat's) inner jaxprs
+    )
     return "/".join(x for x in parts if x and x not in loop) or "-"
 
 
@@ -375,6 +378,8 @@ def _by_scope(device_events, ops):
         if name in ops:
             opcode, op_name = ops[name]
             key = (_scope(op_name), _op_class(name, opcode))
+        elif name.startswith("command_buffer"):  # kernels XLA launched as one CUDA graph
+            key = ("-", "CUDA graph (command buffer)")
         else:  # a copy or an event XLA did not name after an instruction
             key = ("-", re.sub(r"[\s_]*\d+$", "", name)[:40] or "?")
         total[key] += us

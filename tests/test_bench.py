@@ -170,6 +170,8 @@ def test_hlo_op_table_reads_opcode_and_scope():
     assert ops["dot.4"] == ("dot", "jit(<lambda>)/vmap(rnea)/forward_kinematics/dot_general")
     assert ops["t"] == ("tuple", "")
     assert bench._scope(ops["dot.4"][1]) == "rnea/forward_kinematics"
+    gpu_name = "jit(run)/while/body/eval_jaxpr/eval_jaxpr/rcm_control/jit(solve)/custom-call"
+    assert bench._scope(gpu_name) == "rcm_control/jit(solve)"
     assert bench._op_class("dot.4", "dot") == "dot_general"
     assert bench._op_class("bitcast_concatenate_fusion.1", "fusion") == "concatenate (stack)"
 
@@ -195,3 +197,6 @@ def test_gpu_trace_keeps_the_stream_lines_only():
     assert bench._device_threads(pids, unnamed_streams) == {(7, 10)}
     assert bench._device_threads(pids, {(1, 1): "python"}) is None  # GPU lines not named
     assert bench._device_threads({1: "/host:CPU"}, threads) is None  # a CPU trace
+    total, count = bench._by_scope([("command_buffer", 5.0), ("command_buffer", 3.0)], {})
+    assert total == {("-", "CUDA graph (command buffer)"): 8.0}
+    assert count[("-", "CUDA graph (command buffer)")] == 2

@@ -56,7 +56,8 @@ def test_an_explicit_choice_wins(monkeypatch, env):
 
 @pytest.mark.parametrize("version", ["0.9.1", "0.11.2", "0.12.0", "1.0.0"])
 def test_unmeasured_jaxlib_gets_no_flag(monkeypatch, version):
-    """XLA aborts on a flag it does not know: only the measured jaxlib versions get it."""
+    """XLA aborts on a flag it does not know: only the measured jaxlib versions get it.
+    (0.11.2 does abort on `--xla_cpu_use_fusion_emitters`, seen on the GPU machine.)"""
     monkeypatch.delenv("RCM_JAX_NO_XLA_FLAGS", raising=False)
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setattr(importlib.metadata, "version", lambda name: version)
