@@ -240,7 +240,7 @@ def kernel_throughput(kernel: str, n: int, x64: bool = True, repeats: int = 5) -
     with jax.enable_x64(x64):
         fn, (q, qd, qdd), dtype = _kernel_program(kernel, n, x64)
         first, run, _ = timed(fn, q, qd, qdd, repeats=repeats)
-        flops = _flops(fn.lower(q, qd, qdd))
+        flops = _cost(fn.lower(q, qd, qdd), "flops")
     name, what = KERNELS[kernel]
     return dict(
         part="kernels",
@@ -292,10 +292,9 @@ def _scope(op_name: str) -> str:
     forward_kinematics'."""
     parts = op_name.split("/")[1:-1]
     parts = [re.sub(r"^(vmap|jvp|transpose)\((.*)\)$", r"\2", x) for x in parts]
-    loop = (
-        *("while", "body", "cond", "closed_call", "checkpoint", "remat", "rematted_computation"),
-        "eval_jaxpr",  # the GPU's names for the scan body's (and remat's) inner jaxprs
-    )
+    # loop and remat wrappers; eval_jaxpr is the GPU's name for the scan body's inner jaxprs
+    loop = ("while", "body", "cond", "closed_call", "checkpoint", "remat", "rematted_computation")
+    loop += ("eval_jaxpr",)
     return "/".join(x for x in parts if x and x not in loop) or "-"
 
 
@@ -515,11 +514,6 @@ def _cost(program, key: str) -> float | None:
     if isinstance(cost, list):
         cost = cost[0] if cost else None
     return None if not cost or key not in cost else float(cost[key])
-
-
-def _flops(lowered) -> float | None:
-    """XLA's flop count of a lowered program (None where not reported)."""
-    return _cost(lowered, "flops")
 
 
 _COMPILE_SNIPPET = """
