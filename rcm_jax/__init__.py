@@ -4,8 +4,8 @@ Pure functions take the arm parameters first and work on one arm; batch with `ja
 """
 
 # first: XLA reads its flags when it starts
-from rcm_jax._xla_flags import XLA_CPU_FLAG
-from rcm_jax.dynamics import (
+from rcm_jax.apps.runtime import XLA_CPU_FLAG
+from rcm_jax.core.dynamics import (
     beta,
     coriolis_matrix,
     coriolis_torque,
@@ -17,15 +17,14 @@ from rcm_jax.dynamics import (
     mass_matrix_ne,
     rnea,
 )
-from rcm_jax.kinematic_sim import KinematicLog, LambdaSchedule, simulate_kinematic
-from rcm_jax.kinematics import (
+from rcm_jax.core.kinematics import (
     dh_transform,
     forward_kinematics,
     geometric_jacobian,
     p6_p7,
     p6_p7_jacobians,
 )
-from rcm_jax.params import (
+from rcm_jax.core.params import (
     ArmParams,
     inertia_consistency,
     load_params,
@@ -33,7 +32,7 @@ from rcm_jax.params import (
     make_params,
     require_consistent,
 )
-from rcm_jax.rcm import (
+from rcm_jax.core.rcm import (
     ControlOptions,
     RCMGains,
     RCMTarget,
@@ -49,6 +48,7 @@ from rcm_jax.rcm import (
     rcm_point_of,
     thesis_gains,
 )
+from rcm_jax.loop.kinematic_sim import KinematicLog, LambdaSchedule, simulate_kinematic
 
 __version__ = "0.1.0"
 
@@ -99,7 +99,7 @@ __all__ = [
 def __getattr__(name):
     # physically_consistent pulls in optax; import lazily.
     if name == "physically_consistent":
-        from rcm_jax.identification import physically_consistent
+        from rcm_jax.core.identification import physically_consistent
 
         return physically_consistent
     raise AttributeError(name)

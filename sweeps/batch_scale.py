@@ -21,9 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import rcm_jax
-from rcm_jax import sim
-from rcm_jax.bench import thesis_members
-from rcm_jax.metrics import batch_metrics, summarize
+from rcm_jax.apps.bench.suite import thesis_members
+from rcm_jax.loop import sim
+from rcm_jax.loop.metrics import batch_metrics, summarize
 
 
 def members(n: int, duration: float, backend: str, seed: int = 0):

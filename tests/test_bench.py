@@ -1,4 +1,4 @@
-"""`rcm-jax bench` (`rcm_jax.bench`): the report and its target verdicts.
+"""`rcm-jax bench` (`rcm_jax.apps.bench.suite`): the report and its target verdicts.
 
 Throughputs are never asserted here (benchmarks report them; timed unit tests would be flaky):
 the tests check that a tiny run produces a well-formed report from real measurements and that
@@ -10,8 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rcm_jax import bench, bench_ref
-from rcm_jax.cli import main
+from rcm_jax.apps.bench import reference as bench_ref
+from rcm_jax.apps.bench import suite as bench
+from rcm_jax.apps.cli import main
 
 pytestmark = pytest.mark.float32
 
@@ -124,7 +125,7 @@ def test_target_verdicts_use_the_matching_rows():
 
 def test_random_states_lie_within_the_joint_limits():
     """rcm_jax and the references are timed on the same states (bench_ref.random_states)."""
-    from rcm_jax.params import lwr4plus
+    from rcm_jax.core.params import lwr4plus
 
     assert bench.random_states is bench_ref.random_states
     q, qd, qdd = bench.random_states(500)

@@ -1,4 +1,4 @@
-"""The CPU references of `rcm-jax bench` (`rcm_jax.bench_ref`) against rcm_jax itself.
+"""The CPU references of `rcm-jax bench` (`rcm_jax.apps.bench.reference`) against rcm_jax itself.
 
 Oracles: rcm_jax's rnea / crba / mass_matrix_dot_qd / rcm_control / force_at (x64) for the
 reference's building blocks, and `sim.simulate_batch` (backend 'model') for the whole closed loop,
@@ -16,10 +16,13 @@ import numpy as np
 import pytest
 
 import rcm_jax
-from rcm_jax import bench, bench_ref, profiles, sim
-from rcm_jax.dynamics import crba, mass_matrix_dot_qd, rnea
-from rcm_jax.kinematics import p6_p7_jacobians
-from rcm_jax.rcm import ControlOptions, RCMGains, RCMTarget, rcm_control, thesis_gains
+from rcm_jax.apps.bench import reference as bench_ref
+from rcm_jax.apps.bench import suite as bench
+from rcm_jax.core import profiles
+from rcm_jax.core.dynamics import crba, mass_matrix_dot_qd, rnea
+from rcm_jax.core.kinematics import p6_p7_jacobians
+from rcm_jax.core.rcm import ControlOptions, RCMGains, RCMTarget, rcm_control, thesis_gains
+from rcm_jax.loop import sim
 
 DURATION = 0.2  # s: force on at 0.1 s (bench.thesis_members)
 Q_OFF = np.array([0.05, -0.04, 0.03, 0.06, -0.05, 0.04, 0.1])  # rad, member 1 starts off the RCM

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from rcm_jax import cli
+from rcm_jax.apps import cli
 
 
 def _lowered_dot() -> str:

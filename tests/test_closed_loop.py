@@ -1,4 +1,4 @@
-"""The closed loop (`rcm_jax.sim`): force estimation, RCM keeping, reaction, noise, backends.
+"""The closed loop (`rcm_jax.loop.sim`): force estimation, RCM keeping, reaction, noise, backends.
 
 Every rollout here runs in float32 (JAX's default; each test is marked `float32`) so that each
 static configuration compiles once. Static configurations used, each compiled once:
@@ -23,8 +23,8 @@ import numpy as np
 import pytest
 
 import rcm_jax
-from rcm_jax import metrics, sim
-from rcm_jax.scenario import make_scenario
+from rcm_jax.loop import metrics, sim
+from rcm_jax.loop.scenario import make_scenario
 
 pytestmark = pytest.mark.float32
 
@@ -530,7 +530,7 @@ def test_simulate_batch_under_an_outer_jit_traces_again_for_new_shapes():
     `simulate_batch` caches (default and consistent parameters, the MJX model) are built on the
     first call, which here happens inside the outer trace: the cache must hold arrays, not that
     trace's tracers, or the second trace fails with UnexpectedTracerError."""
-    for cached in (sim._default_params, sim._consistent, sim._base_mjx_model):
+    for cached in (sim.default_params, sim.consistent_inertials, sim.base_mjx_model_of):
         cached.cache_clear()
     sc = _scenario(timing={"duration": 0.005, "log_every": 1}, **_force("constant", t_on=0.0))
     run = jax.jit(sim.simulate_batch)

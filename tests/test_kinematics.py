@@ -13,7 +13,7 @@ import pytest
 from conftest import pinocchio_model, random_states
 
 import rcm_jax
-from rcm_jax.mjcf import load_model
+from rcm_jax.loop.mjcf import load_model
 
 N_STATES = 16
 

@@ -13,8 +13,8 @@ import pytest
 from conftest import random_states
 
 import rcm_jax
-from rcm_jax.identification import physically_consistent
-from rcm_jax.mjcf import load_model, mjcf_xml, model_path
+from rcm_jax.core.identification import physically_consistent
+from rcm_jax.loop.mjcf import load_model, mjcf_xml, model_path
 
 N_STATES = 16
 

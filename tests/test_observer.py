@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 import rcm_jax
-from rcm_jax.observer import (
+from rcm_jax.core.observer import (
     ObserverState,
     check_observer_gain,
     force_from_residual,

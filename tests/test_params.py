@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import rcm_jax
-from rcm_jax.params import inertia_from_vector, load_params, make_params
+from rcm_jax.core.params import inertia_from_vector, load_params, make_params
 
 
 def _toml_text():

@@ -1,4 +1,4 @@
-"""External-force profiles and the trocar contact model (`rcm_jax.profiles`).
+"""External-force profiles and the trocar contact model (`rcm_jax.core.profiles`).
 
 Oracles: the closed-form formula of each profile written out here in NumPy; the geometry of the
 contact (point-to-line distance, projection across the tool axis) computed independently.
@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rcm_jax import profiles
+from rcm_jax.core import profiles
 
 T_ON = 0.7
 TIMES = np.array([0.0, 0.3, 0.69, 0.7, 0.81, 1.0, 1.37, 2.2, 3.05, 7.9])

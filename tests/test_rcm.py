@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 
 import rcm_jax
 from rcm_jax import ControlOptions, RCMGains, RCMTarget
-from rcm_jax.rcm import joint_range_cost, joint_range_gradient, lambda_weight
+from rcm_jax.core.rcm import joint_range_cost, joint_range_gradient, lambda_weight
 
 # One jitted callable per function, reused by every test (retraced only per dtype / options).
 _rcm_point_of = jax.jit(rcm_jax.rcm_point_of)

@@ -1,7 +1,7 @@
 """The committed result stores were computed by the code in this checkout.
 
 A sweep store (`results/<name>/meta.json`) and a tuning checkpoint (`results/*/checkpoint.pkl`)
-record the digest of rcm_jax's numerical modules (`rcm_jax.provenance.code_digest`). Rerunning
+record the digest of rcm_jax's numerical modules (`rcm_jax.apps.provenance.code_digest`). Rerunning
 their command refuses a store of other code, so a stale committed store would both misstate
 where its numbers came from and break the README's commands. After an edit to a numerical
 module, rerun the stores (the README names each command).
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from rcm_jax import provenance
+from rcm_jax.apps import provenance
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 STORES = sorted(RESULTS.glob("*/meta.json")) + sorted(RESULTS.glob("*/checkpoint.pkl"))

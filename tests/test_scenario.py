@@ -13,8 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rcm_jax import profiles
-from rcm_jax.scenario import Scenario, load_scenario, make_scenario, validate
+from rcm_jax.core import profiles
+from rcm_jax.loop.scenario import Scenario, load_scenario, make_scenario, validate
 
 Q_CONV = [-1.7549582, -2.0145941, 1.3951710, -1.1897038, -0.80003202, -1.1183525, 0.0]
 

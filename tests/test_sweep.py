@@ -1,4 +1,4 @@
-"""Sweeps (`rcm_jax.sweep`, `rcm-jax sweep` / `plot`): the file, the store, resumption, devices.
+"""Sweeps (`rcm_jax.apps.sweep`, `rcm-jax sweep` and `plot`): file, store, resumption, devices.
 
 Every run here uses one tiny static configuration (model backend, 0.1 s, float32), so the
 in-process runs share one compiled chunk program; the two subprocess runs (four faked CPU devices,
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rcm_jax import sweep as sw
+from rcm_jax.apps.sweep import run as sw
 
 pytestmark = pytest.mark.float32  # the sweep runs in the default float32, like the CLI
 
@@ -170,7 +170,7 @@ def test_a_bad_sweep_file_fails_before_anything_runs(tmp_path, edit, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         sw.load_sweep(path)
     # the CLI reports it and exits 2 without creating a result directory
-    from rcm_jax.cli import main
+    from rcm_jax.apps.cli import main
 
     assert main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 2
     assert not (tmp_path / "out").exists()
@@ -264,8 +264,8 @@ def test_plot_redraws_from_the_store_without_simulating(full, monkeypatch, tmp_p
         raise AssertionError("plot must not simulate")
 
     monkeypatch.setattr(sw, "_chunk_jit", boom)
-    monkeypatch.setattr(sw.sim, "_run", boom)
-    from rcm_jax.plots_sweep import plot_store
+    monkeypatch.setattr(sw.sim, "run", boom)
+    from rcm_jax.apps.plots.sweep import plot_store
 
     paths = plot_store(full["out"], log=_quiet)
     assert [p.name for p in paths] == [
@@ -279,7 +279,7 @@ def test_plot_redraws_from_the_store_without_simulating(full, monkeypatch, tmp_p
 
 
 def test_first_order_overlay_is_the_filter_response():
-    from rcm_jax.plots_sweep import first_order_error, first_order_lag
+    from rcm_jax.apps.plots.sweep import first_order_error, first_order_lag
 
     # K0 = w: |1 - H| = 1/sqrt 2, phase 45 deg
     w = 2 * np.pi * 1.5
@@ -296,7 +296,7 @@ def _cli(args, env=None):
     return [
         sys.executable,
         "-c",
-        "import sys; from rcm_jax.cli import main; sys.exit(main())",
+        "import sys; from rcm_jax.apps.cli import main; sys.exit(main())",
         *args,
     ]
 
@@ -381,7 +381,7 @@ def test_a_tuned_gains_fragment_is_merged_hashed_and_stored(tmp_path):
 
 
 def test_reproduce_takes_the_fragment_as_its_defaults():
-    from rcm_jax.reproduce import _with_defaults
+    from rcm_jax.apps.reproduce import _with_defaults
 
     make = _with_defaults({"observer": {"K_0": [40.0] * 7}, "control": {"K_rcm": [5.0] * 3}})
     sc = make({"control": {"K_t": [2.0] * 3}})

@@ -1,4 +1,4 @@
-"""Gain tuning (`rcm_jax.tune`, `rcm_jax.tune_run`): gradients, parametrisation, the driver.
+"""Gain tuning (`rcm_jax.apps.tuning`): gradients, parametrisation, the driver.
 
 Compiling `value_and_grad` of a closed-loop rollout is the expensive part (45-90 s on a 2-core
 CPU), so the file compiles exactly two gradient programs, each with its forward twin:
@@ -29,9 +29,12 @@ import numpy as np
 import optax
 import pytest
 
-from rcm_jax import profiles, sim, tune, tune_run
-from rcm_jax.params import lwr4plus, thesis_scenario_table
-from rcm_jax.scenario import make_scenario
+from rcm_jax.apps.tuning import loss as tune
+from rcm_jax.apps.tuning import run as tune_run
+from rcm_jax.core import profiles
+from rcm_jax.core.params import lwr4plus, thesis_scenario_table
+from rcm_jax.loop import sim
+from rcm_jax.loop.scenario import make_scenario
 
 Q_CONV = [-1.7549582, -2.0145941, 1.395171, -1.1897038, -0.80003202, -1.1183525, 0.0]
 Q_SINGULAR = [0.0] * 7  # the thesis start: J is singular there
@@ -643,11 +646,11 @@ def test_nested_checkpointing_gives_the_same_gradient():
             "observer": {"K_0": [80.0] * 7},
         }
     )
-    nominal, consistent, mjx_base = sim._inputs(sc, None)
+    inputs = sim.inputs_for(sc)
 
     def loss(k0, remat):
         s = sc.replace(K_0=k0)
-        traj = sim.rollout(sim.models_for(nominal, consistent, mjx_base, s), s, remat=remat)
+        traj = sim.rollout(sim.models_for(*inputs, s), s, remat=remat)
         return jnp.sum(traj.f_hat**2) + jnp.sum(traj.q)
 
     g_plain = jax.jit(jax.grad(lambda k: loss(k, False)))(sc.K_0)
@@ -655,4 +658,4 @@ def test_nested_checkpointing_gives_the_same_gradient():
     assert np.max(np.abs(np.asarray(g_plain))) > 0
     np.testing.assert_allclose(np.asarray(g_nested), np.asarray(g_plain), rtol=1e-10, atol=1e-14)
     with pytest.raises(ValueError, match="remat: expected"):
-        sim.rollout(sim.models_for(nominal, consistent, mjx_base, sc), sc, remat="every")
+        sim.rollout(sim.models_for(*inputs, sc), sc, remat="every")

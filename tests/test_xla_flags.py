@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from rcm_jax import _xla_flags
+from rcm_jax.apps import runtime as _xla_flags
 
 
 def test_import_sets_the_flag_before_xla_starts():

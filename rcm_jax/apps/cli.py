@@ -8,8 +8,8 @@ import sys
 
 
 def _cmd_demo(args) -> int:
-    from rcm_jax.experiments import run_kinematic
-    from rcm_jax.reproduce import run_reproduce
+    from rcm_jax.apps.experiments import run_kinematic
+    from rcm_jax.apps.reproduce import run_reproduce
 
     run_kinematic(args.out + "/kinematic")
     run_reproduce(args.out + "/thesis", backend=args.backend)
@@ -17,8 +17,8 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from rcm_jax.reproduce import run_reproduce
-    from rcm_jax.scenario import load_fragment
+    from rcm_jax.apps.reproduce import run_reproduce
+    from rcm_jax.loop.scenario import load_fragment
 
     gains = load_fragment(args.gains) if args.gains else None
     run_reproduce(args.out, backend=args.backend, quick=args.quick, gains=gains)
@@ -26,7 +26,7 @@ def _cmd_reproduce(args) -> int:
 
 
 def _cmd_kinematic(args) -> int:
-    from rcm_jax.experiments import run_kinematic
+    from rcm_jax.apps.experiments import run_kinematic
 
     run_kinematic(args.out, K_range=args.k_range)
     return 0
@@ -39,11 +39,11 @@ def _cmd_simulate(args) -> int:
     import jax
     import numpy as np
 
-    from rcm_jax import progress
-    from rcm_jax.metrics import trajectory_metrics
-    from rcm_jax.params import lwr4plus
-    from rcm_jax.scenario import load_scenario
-    from rcm_jax.sim import simulate
+    from rcm_jax.core.params import lwr4plus
+    from rcm_jax.loop import progress
+    from rcm_jax.loop.metrics import trajectory_metrics
+    from rcm_jax.loop.scenario import load_scenario
+    from rcm_jax.loop.sim import simulate
 
     sc = load_scenario(args.scenario)
     if args.backend:
@@ -65,21 +65,21 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from rcm_jax.sweep import load_sweep, run_sweep
+    from rcm_jax.apps.sweep.run import load_sweep, run_sweep
 
     sweep = load_sweep(args.file, gains=args.gains)
     result = run_sweep(sweep, out=args.out, chunk=args.chunk, max_chunks=args.max_chunks)
     if not result["complete"]:
         return 1
     if not args.no_plot:
-        from rcm_jax.plots_sweep import plot_store
+        from rcm_jax.apps.plots.sweep import plot_store
 
         plot_store(result["out"])
     return 0
 
 
 def _cmd_plot(args) -> int:
-    from rcm_jax.plots_sweep import plot_store
+    from rcm_jax.apps.plots.sweep import plot_store
 
     plot_store(args.dir)
     return 0
@@ -89,7 +89,7 @@ def _cmd_bench(args) -> int:
     import shlex
     from pathlib import Path
 
-    from rcm_jax.bench import run_bench
+    from rcm_jax.apps.bench.suite import run_bench
 
     command = "rcm-jax bench " + " ".join(shlex.quote(a) for a in args.argv)
 
@@ -113,7 +113,7 @@ def _cmd_tune(args) -> int:
     import time
     from pathlib import Path
 
-    from rcm_jax.tune_run import load_tune_config, random_search, run_tuning, write_report
+    from rcm_jax.apps.tuning.run import load_tune_config, random_search, run_tuning, write_report
 
     cfg = load_tune_config(args.file)
     out = Path(args.out)
@@ -128,7 +128,7 @@ def _cmd_tune(args) -> int:
 
 
 def _cmd_mjcf(args) -> int:
-    from rcm_jax.mjcf import write_mjcf
+    from rcm_jax.loop.mjcf import write_mjcf
 
     path, report = write_mjcf(args.out, trocar_world=tuple(args.trocar))
     print(f"wrote {path}: {report.describe()}")
@@ -139,8 +139,8 @@ def _cmd_consistent(args) -> int:
     import jax
     import numpy as np
 
-    from rcm_jax.identification import physically_consistent
-    from rcm_jax.params import inertia_consistency, load_params
+    from rcm_jax.core.identification import physically_consistent
+    from rcm_jax.core.params import inertia_consistency, load_params
 
     with jax.enable_x64(True):
         table = load_params()
@@ -230,7 +230,7 @@ def main(argv=None) -> int:
     p.add_argument("dir", help="result directory of a sweep, e.g. results/observer_bandwidth")
     p.set_defaults(func=_cmd_plot)
 
-    p = sub.add_parser("bench", help="throughputs side by side (see rcm_jax.bench)")
+    p = sub.add_parser("bench", help="throughputs side by side (see rcm_jax.apps.bench.suite)")
     p.add_argument(
         "--parts",
         default="rollout,grad,memory,kernels,profile,rollout-profile,reference,compile",

@@ -14,8 +14,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from rcm_jax.params import ArmParams
-from rcm_jax.rcm import ControlOptions, RCMGains, RCMTarget, joint_range_cost, rcm_control
+from rcm_jax.core.params import ArmParams
+from rcm_jax.core.rcm import ControlOptions, RCMGains, RCMTarget, joint_range_cost, rcm_control
 
 
 @jax.tree_util.register_dataclass
@@ -160,8 +160,8 @@ def thesis_kinematic_scenario(
     The approach keeps lambda_d = lambda0 for `approach_s`, then each entry of
     `lambda_schedule` holds for `phase_s` (0.5 -> 1 -> 0.8 -> 0.5 for the thesis).
     """
-    from rcm_jax.kinematics import world_to_base
-    from rcm_jax.rcm import thesis_gains
+    from rcm_jax.core.kinematics import world_to_base
+    from rcm_jax.core.rcm import thesis_gains
 
     dtype = params.mass.dtype
     values = [table["lambda0"], *table["lambda_schedule"]]

@@ -63,10 +63,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rcm_jax import metrics as _metrics
-from rcm_jax import progress as _progress
-from rcm_jax import provenance, sim
-from rcm_jax.scenario import (
+from rcm_jax.apps import provenance
+from rcm_jax.loop import metrics as _metrics
+from rcm_jax.loop import progress as _progress
+from rcm_jax.loop import sim
+from rcm_jax.loop.scenario import (
     _SCHEMA,
     load_fragment,
     merge_config,
@@ -458,8 +459,8 @@ def default_chunk(sweep: Sweep, n_devices: int) -> int:
 
 
 def _chunk_program(nominal, consistent, mjx_base, batch, trace_idx, traces, q_min, q_max):
-    traj = jax.vmap(sim._run, in_axes=(None, None, None, 0, None))(
-        nominal, consistent, mjx_base, batch, True
+    traj = jax.vmap(sim.run, in_axes=(None, 0, None))(
+        sim.SimInputs(nominal, consistent, mjx_base), batch, True
     )
     m = _metrics.batch_metrics(traj, batch, q_min, q_max)
     kept = {name: getattr(traj, name)[:, trace_idx] for name in traces}
@@ -574,7 +575,7 @@ def run_sweep(
 
     `max_chunks` stops after that many chunks of this call (a stand-in for an interruption).
     """
-    from rcm_jax.params import lwr4plus
+    from rcm_jax.core.params import lwr4plus
 
     if sweep.distributed:
         jax.distributed.initialize()
@@ -663,7 +664,7 @@ def run_sweep(
     first = True
     ran = 0
     t_call = time.perf_counter()
-    consistent = sim._consistent(dtype_name)
+    consistent = sim.consistent_inertials(dtype_name)
     mjx_base = sim.base_mjx_model() if sweep.base["sim"]["backend"] == "mjx" else None
     _progress.set_reporter(bar.draw)
     try:

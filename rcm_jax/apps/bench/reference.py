@@ -9,7 +9,7 @@ runs in C). The bindings release the GIL inside each mj_* call (measured: two th
 Python around it costs under the GIL, so Python threads do not speed these loops up; processes
 do. One call = one arm state; float64 throughout.
 
-Closed loop (part "reference"): the control period of `rcm_jax.sim.control_step` for the bench
+Closed loop (part "reference"): the control period of `rcm_jax.loop.sim.control_step` for the bench
 scenario (`bench.thesis_members`), written again without JAX: MuJoCo C physics (`mj_step1` /
 `mj_step2`, semi-implicit Euler, the force through `xfrc_applied` on link 7 as in
 `sim._physics_mjx`), the nominal dynamics B(q) and n(q, qd) from MuJoCo on the same MJCF (its
@@ -38,7 +38,7 @@ import numpy as np
 
 BODY7 = 8  # MuJoCo bodies: world, base, link1..link7
 FD_STEP = 1e-5  # rad: step |h qd|_inf of the central difference of B(q) along qd
-FORCE_DAMPING_EPS = 8.0  # as rcm_jax.observer.FORCE_DAMPING_EPS
+FORCE_DAMPING_EPS = 8.0  # as rcm_jax.core.observer.FORCE_DAMPING_EPS
 EPS64 = float(np.finfo(np.float64).eps)
 
 
@@ -75,7 +75,7 @@ def table_float64(path=None) -> dict[str, np.ndarray]:
     from importlib import resources
     from pathlib import Path
 
-    from rcm_jax.params import inertia_from_vector
+    from rcm_jax.core.params import inertia_from_vector
 
     if path is None:
         text = resources.files("rcm_jax.data").joinpath("lwr4plus.toml").read_text()
@@ -230,7 +230,7 @@ def pinocchio_kernels(
 @functools.lru_cache(maxsize=1)
 def _mj_model():
     """The committed MJCF, constraint-free (as `sim.base_mjx_model`); cached per process."""
-    from rcm_jax.mjcf import load_model
+    from rcm_jax.loop.mjcf import load_model
 
     return load_model(constraint_free=True)
 
@@ -510,7 +510,8 @@ def member_specs(scenario_batch, member_indices=None) -> tuple[dict, dict]:
             bad.append(f"{path} (only {want} for every member)")
     if bad:
         raise ValueError(
-            "rcm_jax.bench_ref supports only the bench scenario; unsupported: " + ", ".join(bad)
+            "rcm_jax.apps.bench.reference supports only the bench scenario; unsupported: "
+            + ", ".join(bad)
         )
     spec = {}
     for name, path in _LEAVES.items():
@@ -537,8 +538,8 @@ class _Arm:
         m = copy.copy(_mj_model())  # own copy: the loop sets its timestep
         if np.any(m.dof_damping != 0):
             raise ValueError(
-                "rcm_jax.bench_ref assumes the MJCF's zero joint damping (viscous friction); "
-                f"got dof_damping {m.dof_damping}"
+                "rcm_jax.apps.bench.reference assumes the MJCF's zero joint damping "
+                f"(viscous friction); got dof_damping {m.dof_damping}"
             )
         self.m = m
         self.kin = mujoco.MjData(m)  # controller FK at q_d
@@ -620,7 +621,7 @@ def _smoothstep(x):
 
 
 def rcm_law(p6, p7, J6, J7, q, lam, p_trocar, lambda_d, gamma_d, psi_d, L, q_min, q_max, g, opt):
-    """`rcm_jax.rcm.rcm_control` in NumPy for b members, base frame: returns xdot (b, 8).
+    """`rcm_jax.core.rcm.rcm_control` in NumPy for b members, base frame: returns xdot (b, 8).
 
     p6, p7 (b, 3) m; J6, J7 (b, 3, 7); q (b, 7) rad; lam, lambda_d, gamma_d, psi_d (b,);
     p_trocar (b, 3) m; L () m tool offset; q_min, q_max (7,) rad; g dict of the gains (K_rcm,
@@ -671,7 +672,7 @@ def rcm_law(p6, p7, J6, J7, q, lam, p_trocar, lambda_d, gamma_d, psi_d, L, q_min
 
 
 def force_at(spec: dict, t: float) -> np.ndarray:
-    """`rcm_jax.profiles.force_at` for every member: (b, 3) N world."""
+    """`rcm_jax.core.profiles.force_at` for every member: (b, 3) N world."""
     s = t - spec["force_t_on"]
     two_pi = 2.0 * np.pi
     f = (
@@ -903,7 +904,7 @@ def reference_throughput(
     default dtype; reuses a compiled rollout of the same shape) and add its differences
     (`compare`) to the row.
     """
-    from rcm_jax.bench import thesis_members
+    from rcm_jax.apps.bench.suite import thesis_members
 
     processes = max(1, min(processes or cpu_count(), n_members))
     batch = thesis_members(n_members, duration, backend)
@@ -911,7 +912,7 @@ def reference_throughput(
     n_steps = static["n_steps"]
     extra = {}
     if check:
-        from rcm_jax import sim
+        from rcm_jax.loop import sim
 
         traj = sim.simulate_batch(batch)
         ref = _run_specs(spec, static, n_steps, 1)

@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rcm_jax import profiles
-from rcm_jax.params import thesis_scenario_table
-from rcm_jax.rcm import ControlOptions, RCMGains
+from rcm_jax.core import profiles
+from rcm_jax.core.params import thesis_scenario_table
+from rcm_jax.core.rcm import ControlOptions, RCMGains
 
 
 def _static(default):

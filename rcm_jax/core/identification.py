@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rcm_jax.dynamics import rnea
-from rcm_jax.params import ArmParams, inertia_consistency
+from rcm_jax.core.dynamics import rnea
+from rcm_jax.core.params import ArmParams, inertia_consistency
 
 _IU = np.triu_indices(4)
 

@@ -1,6 +1,6 @@
 """`rcm-jax reproduce`: the experiments of thesis chapters 5-6 in closed loop -> results/thesis/.
 
-Each experiment is one compiled rollout (or one batched rollout) of `rcm_jax.sim`. Force
+Each experiment is one compiled rollout (or one batched rollout) of `rcm_jax.loop.sim`. Force
 experiments start from the converged RCM pose, computed here by the kinematic law from the
 thesis's q0 = 0, so that the approach need not be simulated again for each.
 """
@@ -15,13 +15,15 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from rcm_jax import plots_thesis, profiles, progress
-from rcm_jax.kinematic_sim import simulate_kinematic, thesis_kinematic_scenario
-from rcm_jax.metrics import Metrics, batch_metrics, trajectory_metrics
-from rcm_jax.params import lwr4plus, thesis_scenario_table
-from rcm_jax.scenario import make_scenario as _make_scenario
-from rcm_jax.scenario import merge_config
-from rcm_jax.sim import simulate, simulate_batch, stack
+from rcm_jax.apps.plots import thesis as plots_thesis
+from rcm_jax.core import profiles
+from rcm_jax.core.params import lwr4plus, thesis_scenario_table
+from rcm_jax.loop import progress
+from rcm_jax.loop.kinematic_sim import simulate_kinematic, thesis_kinematic_scenario
+from rcm_jax.loop.metrics import Metrics, batch_metrics, trajectory_metrics
+from rcm_jax.loop.scenario import make_scenario as _make_scenario
+from rcm_jax.loop.scenario import merge_config
+from rcm_jax.loop.sim import simulate, simulate_batch, stack
 
 A = profiles.DEFAULT_AMPLITUDES
 K_REACT = 0.02  # m/(N*s), admittance gain of the reaction experiment

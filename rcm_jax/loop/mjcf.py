@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rcm_jax.params import ArmParams, require_consistent
+from rcm_jax.core.params import ArmParams, require_consistent
 
 DEFAULT_PATH = Path("mjcf") / "lwr4plus.xml"
 SITES = ("p6", "flange", "tool_tip")
@@ -147,8 +147,8 @@ def write_mjcf(path: str | Path = DEFAULT_PATH, params: ArmParams | None = None,
     """
     import jax
 
-    from rcm_jax.identification import physically_consistent
-    from rcm_jax.params import load_params
+    from rcm_jax.core.identification import physically_consistent
+    from rcm_jax.core.params import load_params
 
     with jax.enable_x64(True):
         base = load_params() if params is None else params
@@ -165,7 +165,7 @@ def write_mjcf(path: str | Path = DEFAULT_PATH, params: ArmParams | None = None,
 
 def model_path() -> Path | None:
     """The committed MJCF `mjcf/lwr4plus.xml` of a source checkout, or None if not present."""
-    here = Path(__file__).resolve().parent.parent / DEFAULT_PATH
+    here = Path(__file__).resolve().parents[2] / DEFAULT_PATH
     return here if here.exists() else None
 
 

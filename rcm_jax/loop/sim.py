@@ -20,20 +20,20 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from rcm_jax import profiles
-from rcm_jax import progress as _progress
-from rcm_jax.dynamics import crba, forward_dynamics, rnea
-from rcm_jax.kinematic_sim import kahan_add
-from rcm_jax.kinematics import forward_kinematics, point_jacobian, tool_points, world_to_base
-from rcm_jax.observer import (
+from rcm_jax.core import profiles
+from rcm_jax.core.dynamics import crba, forward_dynamics, rnea
+from rcm_jax.core.kinematics import forward_kinematics, point_jacobian, tool_points, world_to_base
+from rcm_jax.core.observer import (
     ObserverState,
     force_from_residual,
     observer_init,
     observer_update,
 )
-from rcm_jax.params import ArmParams
-from rcm_jax.rcm import RCMTarget, p6_target, rcm_control, rcm_point
-from rcm_jax.scenario import Scenario
+from rcm_jax.core.params import ArmParams
+from rcm_jax.core.rcm import RCMTarget, p6_target, rcm_control, rcm_point
+from rcm_jax.loop import progress as _progress
+from rcm_jax.loop.kinematic_sim import kahan_add
+from rcm_jax.loop.scenario import Scenario
 
 COULOMB_SMOOTHING = 0.01  # rad/s: Coulomb friction -c tanh(qd / 0.01), smooth for gradients
 DIVERGED_Q = 1e3  # rad: a joint beyond this (or any non-finite state) flags divergence
@@ -365,7 +365,7 @@ def rollout(
 
     One `lax.scan` over logged samples, each an inner scan over the unlogged steps, so memory is
     bounded by the number of samples. Pure: jit it, vmap it, differentiate it. With `progress`,
-    about 50 updates are sent to `rcm_jax.progress` through `jax.debug.callback`. With `remat`,
+    about 50 updates are sent to `rcm_jax.loop.progress` through `jax.debug.callback`. With `remat`,
     each control step is wrapped in `jax.checkpoint`, so reverse-mode memory grows with the
     horizon by one loop state per step instead of all the step's intermediates (`remat=True`
     or "step"). `remat="sample"` also checkpoints each logged sample (nested checkpointing):
@@ -416,7 +416,7 @@ def rollout(
 def base_mjx_model():
     """The constraint-free MJX model of the committed MJCF (impl='jax', differentiable), in the
     default float dtype of the caller (float64 under x64)."""
-    return _base_mjx_model(str(jnp.zeros(()).dtype))
+    return base_mjx_model_of(str(jnp.zeros(()).dtype))
 
 
 def _constant_cache(maxsize: int):
@@ -437,17 +437,19 @@ def _constant_cache(maxsize: int):
 
 
 @_constant_cache(maxsize=2)
-def _base_mjx_model(dtype_name: str):
+def base_mjx_model_of(dtype_name: str):
+    """`base_mjx_model()` for a dtype name ('float32', 'float64'); cached."""
     from mujoco import mjx
 
-    from rcm_jax.mjcf import load_model
+    from rcm_jax.loop.mjcf import load_model
 
     return mjx.put_model(load_model(constraint_free=True), impl="jax")
 
 
 @_constant_cache(maxsize=8)
-def _consistent(dtype_name: str):
-    from rcm_jax.mjcf import read_inertials
+def consistent_inertials(dtype_name: str) -> dict:
+    """The MJCF's physically consistent inertials {mass, com, inertia} as arrays; cached."""
+    from rcm_jax.loop.mjcf import read_inertials
 
     return {k: jnp.asarray(v, dtype_name) for k, v in read_inertials().items()}
 
@@ -459,31 +461,44 @@ def models_for(nominal: ArmParams, consistent: dict, mjx_base, sc: Scenario) -> 
     return Models(nominal, true, mjx_model)
 
 
-def _run(nominal, consistent, mjx_base, sc, progress=False):
+class SimInputs(NamedTuple):
+    """The constants a rollout program takes besides the scenario (see `inputs_for`)."""
+
+    nominal: ArmParams  # controller and observer model
+    consistent: dict  # {mass, com, inertia} of the simulated arm (the MJCF's consistent set)
+    mjx_base: Any  # mjx.Model of the MJCF for backend 'mjx', else None
+
+
+def run(inputs: SimInputs, sc: Scenario, progress: bool = False) -> Trajectory:
+    """The rollout program that `simulate` compiles: pure in `inputs` and `sc` (vmap over sc)."""
+    nominal, consistent, mjx_base = inputs
     return rollout(models_for(nominal, consistent, mjx_base, sc), sc, progress)
 
 
-_run_jit = jax.jit(_run, static_argnums=4)
-_run_batch_jit = jax.jit(jax.vmap(_run, in_axes=(None, None, None, 0, None)), static_argnums=4)
+run_jit = jax.jit(run, static_argnums=2)
+run_batch_jit = jax.jit(jax.vmap(run, in_axes=(None, 0, None)), static_argnums=2)
 
 
 @_constant_cache(maxsize=4)
-def _default_params(dtype_name: str) -> ArmParams:
-    from rcm_jax.params import lwr4plus
+def default_params(dtype_name: str) -> ArmParams:
+    """`lwr4plus()` in a dtype ('float32', 'float64'); cached."""
+    from rcm_jax.core.params import lwr4plus
 
     return lwr4plus()
 
 
-def _inputs(sc: Scenario, params: ArmParams | None):
-    nominal = _default_params(str(jnp.zeros(()).dtype)) if params is None else params
-    consistent = _consistent(str(nominal.mass.dtype))
+def inputs_for(sc: Scenario, params: ArmParams | None = None) -> SimInputs:
+    """The constants of `run` for `sc`: `params` (default: the thesis table) as the nominal
+    model, the MJCF's consistent inertials, and the MJX model if `sc.backend == 'mjx'`."""
+    nominal = default_params(str(jnp.zeros(()).dtype)) if params is None else params
+    consistent = consistent_inertials(str(nominal.mass.dtype))
     mjx_base = base_mjx_model() if sc.backend == "mjx" else None
-    return nominal, consistent, mjx_base
+    return SimInputs(nominal, consistent, mjx_base)
 
 
 def simulate(sc: Scenario, params: ArmParams | None = None, progress: bool = False) -> Trajectory:
     """Run one scenario (jit-compiled once per static configuration)."""
-    return _run_jit(*_inputs(sc, params), sc, progress)
+    return run_jit(inputs_for(sc, params), sc, progress)
 
 
 def simulate_batch(
@@ -494,7 +509,7 @@ def simulate_batch(
     One compiled, vmapped rollout; a diverging member is flagged in its own row and leaves the
     others untouched.
     """
-    return _run_batch_jit(*_inputs(scenarios, params), scenarios, progress)
+    return run_batch_jit(inputs_for(scenarios, params), scenarios, progress)
 
 
 def tile(sc: Scenario, n: int) -> Scenario:

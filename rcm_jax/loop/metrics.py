@@ -11,8 +11,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from rcm_jax.scenario import Scenario
-from rcm_jax.sim import Trajectory
+from rcm_jax.loop.scenario import Scenario
+from rcm_jax.loop.sim import Trajectory
 
 MAX_LAG_S = 0.5  # s, largest estimation lag searched
 

@@ -14,8 +14,8 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-from rcm_jax.kinematics import p6_p7_jacobians
-from rcm_jax.params import ArmParams, check_shape
+from rcm_jax.core.kinematics import p6_p7_jacobians
+from rcm_jax.core.params import ArmParams, check_shape
 
 
 def rcm_point(p6, p7, lam) -> jax.Array:

@@ -10,11 +10,11 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from rcm_jax import plots
-from rcm_jax.kinematic_sim import simulate_kinematic, thesis_kinematic_scenario
-from rcm_jax.kinematics import forward_kinematics, p6_p7
-from rcm_jax.params import lwr4plus, thesis_scenario_table
-from rcm_jax.rcm import ControlOptions
+from rcm_jax.apps.plots import common as plots
+from rcm_jax.core.kinematics import forward_kinematics, p6_p7
+from rcm_jax.core.params import lwr4plus, thesis_scenario_table
+from rcm_jax.core.rcm import ControlOptions
+from rcm_jax.loop.kinematic_sim import simulate_kinematic, thesis_kinematic_scenario
 
 _simulate = jax.jit(
     simulate_kinematic, static_argnames=("n_steps", "log_every", "options", "bound_lambda")

@@ -1,5 +1,5 @@
 """`rcm-jax tune <file.toml>`: the tuning driver (config, scenario sets, optimisation loop,
-checkpoint and resume, random-search baseline, report). The numerics live in `rcm_jax.tune`.
+checkpoint and resume, random-search baseline, report). Numerics: `rcm_jax.apps.tuning.loss`.
 """
 
 from __future__ import annotations
@@ -18,11 +18,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rcm_jax import provenance, sim
-from rcm_jax.metrics import batch_metrics
-from rcm_jax.params import lwr4plus
-from rcm_jax.scenario import _check_value, make_scenario, validate
-from rcm_jax.tune import SEARCH_BOX, LossWeights, gains_of, init, make_loss
+from rcm_jax.apps import provenance
+from rcm_jax.apps.tuning.loss import SEARCH_BOX, LossWeights, gains_of, init, make_loss
+from rcm_jax.core.params import lwr4plus
+from rcm_jax.loop import sim
+from rcm_jax.loop.metrics import batch_metrics
+from rcm_jax.loop.scenario import _check_value, make_scenario, validate
 
 _TUNE_SCHEMA = {
     "params": ("str_list", None, ["K_rcm", "K_t", "K_0"], None),
@@ -122,7 +123,7 @@ def load_tune_config(doc: dict | str | Path, source: str | None = None) -> TuneC
     for k in sset["kinds"]:
         if k not in _KINDS:
             raise ValueError(f"{source}: set.kinds: unknown {k!r}; expected from {list(_KINDS)}")
-    from rcm_jax.tune import TUNABLE
+    from rcm_jax.apps.tuning.loss import TUNABLE
 
     for p in tune["params"]:
         if p not in TUNABLE:
@@ -390,7 +391,7 @@ def write_report(
     cfg: TuneConfig, result: dict, out: str | Path, search_wall: float, search_best, log=print
 ):
     """Compare thesis gains, the search's best and the tuned gains on the validation set."""
-    from rcm_jax import plots
+    from rcm_jax.apps.plots import common as plots
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -399,7 +400,7 @@ def write_report(
     _, evaluate, _ = compiled_loss(cfg, val)
     theta_thesis = init(jax.tree_util.tree_map(lambda x: x[0], val), cfg.params)
     rows = []
-    from rcm_jax.tune import apply_gains
+    from rcm_jax.apps.tuning.loss import apply_gains
 
     for name, theta, wall in (
         ("thesis gains", theta_thesis, 0.0),

@@ -12,27 +12,27 @@ import platform
 import subprocess
 from pathlib import Path
 
-_PKG = Path(__file__).resolve().parent
+_PKG = Path(__file__).resolve().parents[1]
 
 
 # the modules whose code decides the numbers in a sweep table or a tuning run (not the CLI,
 # plots, benchmarks or progress output, whose edits change no result)
 NUMERIC_MODULES = (
-    "params",
-    "kinematics",
-    "dynamics",
-    "rcm",
-    "kinematic_sim",
-    "identification",
-    "mjcf",
-    "observer",
-    "profiles",
-    "scenario",
-    "sim",
-    "metrics",
-    "tune",
-    "tune_run",
-    "sweep",
+    "core/params",
+    "core/kinematics",
+    "core/dynamics",
+    "core/rcm",
+    "loop/kinematic_sim",
+    "core/identification",
+    "loop/mjcf",
+    "core/observer",
+    "core/profiles",
+    "loop/scenario",
+    "loop/sim",
+    "loop/metrics",
+    "apps/tuning/loss",
+    "apps/tuning/run",
+    "apps/sweep/run",
 )
 
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from rcm_jax.kinematics import forward_kinematics, point_jacobian
-from rcm_jax.params import ArmParams, check_shape
+from rcm_jax.core.kinematics import forward_kinematics, point_jacobian
+from rcm_jax.core.params import ArmParams, check_shape
 
 
 def _link_geometry(params: ArmParams, q):

@@ -18,9 +18,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from rcm_jax import sim
-from rcm_jax.params import ArmParams
-from rcm_jax.scenario import Scenario
+from rcm_jax.core.params import ArmParams
+from rcm_jax.loop import sim
+from rcm_jax.loop.scenario import Scenario
 
 TUNABLE = ("K_rcm", "K_t", "K_0", "K_react", "K_lambda", "K_range")
 # search box of the random-search baseline, and of valid initial values: (low, high)
@@ -124,7 +124,7 @@ def loss_terms(traj: sim.Trajectory, sc: Scenario, params: ArmParams) -> LossTer
 
     Every window is fixed by the scenario (`t >= settle_time`, and `t >= force.t_on` for the
     estimate), never by the tuned gains: a window that starts 5/K_0 after the force (as in
-    `rcm_jax.metrics`) lets the optimizer shrink K_0 until the window is empty.
+    `rcm_jax.loop.metrics`) lets the optimizer shrink K_0 until the window is empty.
     """
     t = traj.t
     settled = (t >= sc.settle_time).astype(traj.e_rcm.dtype)
@@ -159,11 +159,12 @@ def make_loss(
 
     `remat` is passed to `sim.rollout` ("step": one loop state kept per control step; "sample":
     one per logged sample, for one more forward pass)."""
-    nominal, consistent, mjx_base = sim._inputs(backend_batch, params)
+    inputs = sim.inputs_for(backend_batch, params)
+    nominal = inputs.nominal
 
     def one(theta, sc):
         sc = apply_gains(theta, sc)
-        models = sim.models_for(nominal, consistent, mjx_base, sc)
+        models = sim.models_for(*inputs, sc)
         traj = sim.rollout(models, sc, remat=remat)
         return loss_terms(traj, sc, nominal)
 

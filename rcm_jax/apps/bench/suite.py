@@ -7,7 +7,7 @@ reported as such), with its batch size, dtype and device. Parts:
   grad      value-and-gradient of the tuning loss through the same rollout: env-steps/s, compile
             time and memory (XLA's buffer assignment for the program, and the device's peak)
   kernels   batched rnea / mass_matrix / Jacobians / control and observer step, against
-            Pinocchio and MuJoCo C on all cores of this host (`rcm_jax.bench_ref`)
+            Pinocchio and MuJoCo C on all cores of this host (`rcm_jax.apps.bench.reference`)
   reference the same closed loop with MuJoCo C physics and NumPy control/observer, one process
             per core, checked against rcm_jax's trajectory before it is timed
   compile   time to the first result of the demo rollout
@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rcm_jax.bench_ref import cpu_count, random_states
+from rcm_jax.apps.bench.reference import cpu_count, random_states
 
 Q_CONV = [-1.7549582, -2.0145941, 1.395171, -1.1897038, -0.80003202, -1.1183525, 0.0]
 
@@ -46,8 +46,8 @@ Q_CONV = [-1.7549582, -2.0145941, 1.395171, -1.1897038, -0.80003202, -1.1183525,
 def thesis_members(n: int, duration: float, backend: str, seed: int = 0, log_every: int = 10):
     """n members of the thesis scenario at the converged RCM pose, each with its own breathing-
     rate sine force (0.1-2 Hz, 0.5-3 N, horizontal direction) and observer gain K_0 (2-100 /s)."""
-    from rcm_jax import sim
-    from rcm_jax.scenario import make_scenario
+    from rcm_jax.loop import sim
+    from rcm_jax.loop.scenario import make_scenario
 
     sc = make_scenario(
         {
@@ -117,7 +117,7 @@ def _program_bytes(compiled) -> int | None:
 
 
 def rollout_throughput(backend: str, n: int, duration: float, repeats: int = 3) -> dict:
-    from rcm_jax import sim
+    from rcm_jax.loop import sim
 
     batch = thesis_members(n, duration, backend)
     first, run, traj = timed(sim.simulate_batch, batch, repeats=repeats)
@@ -147,8 +147,8 @@ def gradient_throughput(
 
     With run=False the program is only compiled: its memory is XLA's buffer assignment
     (arguments + outputs + temporaries), exact for this backend without running it."""
-    from rcm_jax import tune
-    from rcm_jax.params import lwr4plus
+    from rcm_jax.apps.tuning import loss as tune
+    from rcm_jax.core.params import lwr4plus
 
     batch = thesis_members(n, duration, backend)
     loss = tune.make_loss(lwr4plus(), tune.LossWeights(), batch, remat=remat)
@@ -196,8 +196,8 @@ KERNELS = {
 
 def _kernel_fns(params):
     """{name: f(q, qd, qdd) for one arm}: the batched kernels of the comparison."""
-    from rcm_jax import dynamics, kinematics, observer, rcm
-    from rcm_jax.scenario import make_scenario
+    from rcm_jax.core import dynamics, kinematics, observer, rcm
+    from rcm_jax.loop.scenario import make_scenario
 
     sc = make_scenario({"task": {"q0": Q_CONV}}, dtype=params.mass.dtype)
     target = rcm.RCMTarget(
@@ -228,7 +228,7 @@ def _kernel_fns(params):
 def _kernel_program(kernel: str, n: int, x64: bool):
     """`kernel` jitted and vmapped over n states, the states (bench_ref.random_states) and the
     dtype. Call inside `jax.enable_x64(x64)`, so the parameters take that context's dtype."""
-    from rcm_jax.params import lwr4plus
+    from rcm_jax.core.params import lwr4plus
 
     dtype = jnp.float64 if x64 else jnp.float32
     fn = jax.jit(jax.vmap(_kernel_fns(lwr4plus())[kernel]))
@@ -432,10 +432,10 @@ def kernel_profile(kernel: str, n: int, x64: bool = True, repeats: int = 3, top:
 def _step_cost(backend: str, n: int) -> tuple[float | None, float | None]:
     """XLA's (flops, bytes accessed) per member of one control step compiled on its own, vmapped
     over n members (a rollout's loop body; XLA's cost analysis does not count loop trips)."""
-    from rcm_jax import sim
+    from rcm_jax.loop import sim
 
     batch = thesis_members(n, 0.01, backend)
-    inputs = sim._inputs(batch, None)
+    inputs = sim.inputs_for(batch)
 
     def init(sc):
         return sim.init_state(sim.models_for(*inputs, sc), sc)
@@ -455,11 +455,11 @@ def rollout_profile(backend: str, n: int, steps: int = 100, top: int = 12) -> li
     threads), kernels launched per step, and XLA's flops and bytes per member of one step
     compiled alone (with the bandwidth those bytes would need at the measured device time). The
     other rows split the device time by (named scope, kind of op)."""
-    from rcm_jax import sim
+    from rcm_jax.loop import sim
 
     batch = thesis_members(n, steps * 1e-3, backend)
-    args = (*sim._inputs(batch, None), batch)  # the program `sim.simulate_batch` runs
-    compiled = sim._run_batch_jit.lower(*args, False).compile()
+    args = (sim.inputs_for(batch), batch)  # the program `sim.simulate_batch` runs
+    compiled = sim.run_batch_jit.lower(*args, False).compile()
     ops = _hlo_ops(compiled.as_text())
     _, wall, _ = timed(compiled, *args, repeats=1)
     events, pids = _trace(compiled, args, repeats=1, warm=True)  # `timed` ran it
@@ -531,7 +531,7 @@ _COMPILE_BODIES = {
         "sc.n_steps, 1, e.ControlOptions(), True))"
     ),
     "demo closed-loop rollout (model backend, 10 s)": (
-        "from rcm_jax import sim\nfrom rcm_jax.scenario import make_scenario\n"
+        "from rcm_jax import sim\nfrom rcm_jax.loop.scenario import make_scenario\n"
         "sc = make_scenario({'force': {'kind': 'sine', 'amplitude': 2.0}, 'timing': "
         "{'duration': 10.0}})\njax.block_until_ready(sim.simulate(sc))"
     ),
@@ -663,7 +663,7 @@ def run_bench(args, log=print, partial=None) -> list[str]:
                     ),
                 )
     if "kernels" in parts:
-        from rcm_jax import bench_ref
+        from rcm_jax.apps.bench import reference as bench_ref
 
         threads = cpu_count()
         for n in _ints(args.kernel_sizes, "--kernel-sizes"):
@@ -673,7 +673,7 @@ def run_bench(args, log=print, partial=None) -> list[str]:
             for row in bench_ref.kernel_references(n, threads, args.repeats):
                 add("kernels", row)
     if "reference" in parts:
-        from rcm_jax import bench_ref
+        from rcm_jax.apps.bench import reference as bench_ref
 
         for n in _ints(args.ref_sizes, "--ref-sizes"):
             add(

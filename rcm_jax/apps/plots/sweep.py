@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rcm_jax.plots import _save, plt
-from rcm_jax.sweep import read_table, store_sweep
+from rcm_jax.apps.plots.common import _save, plt
+from rcm_jax.apps.sweep.run import read_table, store_sweep
 
 
 def first_order_error(freq_hz, K0):

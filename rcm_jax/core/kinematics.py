@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from rcm_jax.params import ArmParams, check_shape
+from rcm_jax.core.params import ArmParams, check_shape
 
 
 def dh_transform(a, alpha, d, theta) -> jax.Array:

@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rcm_jax.dynamics import crba, mass_matrix_dot_qd, rnea
-from rcm_jax.params import ArmParams
+from rcm_jax.core.dynamics import crba, mass_matrix_dot_qd, rnea
+from rcm_jax.core.params import ArmParams
 
 
 class ObserverState(NamedTuple):

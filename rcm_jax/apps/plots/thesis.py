@@ -1,6 +1,6 @@
 """Figures of `rcm-jax reproduce`: closed-loop analogues of thesis figures 5.1-5.4 and 6.1-6.20.
 
-Each function takes a NumPy trajectory (`rcm_jax.sim.Trajectory` of arrays) and a path.
+Each function takes a NumPy trajectory (`rcm_jax.loop.sim.Trajectory` of arrays) and a path.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rcm_jax.plots import _save, _switches, plt
+from rcm_jax.apps.plots.common import _save, _switches, plt
 
 
 def insertion(path, tr, switch_times):
