@@ -1,7 +1,8 @@
 """The committed result stores were computed by the code in this checkout.
 
 A sweep store (`results/<name>/meta.json`) and a tuning checkpoint (`results/*/checkpoint.pkl`)
-record the digest of rcm_jax's numerical modules (`rcm_jax.apps.provenance.code_digest`). Rerunning
+record the digest of rcm_jax's numeric layers and of their application's package
+(`rcm_jax.apps.provenance.code_digest`). Rerunning
 their command refuses a store of other code, so a stale committed store would both misstate
 where its numbers came from and break the README's commands. After an edit to a numerical
 module, rerun the stores (the README names each command).
@@ -34,6 +35,7 @@ def test_there_are_committed_stores():
 
 @pytest.mark.parametrize("path", STORES, ids=lambda p: str(p.relative_to(RESULTS)))
 def test_committed_store_was_computed_by_this_code(path):
-    assert _code_hash(path) == provenance.code_digest(), (
+    code = provenance.SWEEP_CODE if path.suffix == ".json" else provenance.TUNING_CODE
+    assert _code_hash(path) == provenance.code_digest(*code), (
         f"{path.relative_to(RESULTS.parent)} was computed by other rcm_jax code: rerun it"
     )

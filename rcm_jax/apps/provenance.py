@@ -15,37 +15,40 @@ from pathlib import Path
 _PKG = Path(__file__).resolve().parents[1]
 
 
-# the modules whose code decides the numbers in a sweep table or a tuning run (not the CLI,
-# plots, benchmarks or progress output, whose edits change no result)
-NUMERIC_MODULES = (
-    "core/params",
-    "core/kinematics",
-    "core/dynamics",
-    "core/rcm",
-    "loop/kinematic_sim",
-    "core/identification",
-    "loop/mjcf",
-    "core/observer",
-    "core/profiles",
-    "loop/scenario",
-    "loop/sim",
-    "loop/metrics",
-    "apps/tuning/loss",
-    "apps/tuning/run",
-    "apps/sweep/run",
-)
+# The numeric layers: every file under these package folders decides the numbers of every
+# result store. The applications (CLI, plots, benchmarks, progress output) are not among them,
+# so editing them invalidates nothing; a store adds the folder of its own application (a sweep
+# store `apps/sweep`, a tuning checkpoint `apps/tuning`).
+NUMERIC_SUBTREES = ("core", "loop", "data")
+SWEEP_CODE = ("apps/sweep",)
+TUNING_CODE = ("apps/tuning",)
+
+
+def _files(subtree: str) -> list[Path]:
+    root = _PKG / subtree
+    if root.is_file():
+        return [root]
+    if not root.is_dir():
+        raise ValueError(f"code_digest: {subtree!r} is not a folder or file of rcm_jax")
+    return sorted(
+        f for f in root.rglob("*") if f.is_file() and f.suffix in (".py", ".toml", ".xml")
+    )
 
 
 @functools.cache
-def code_digest() -> str:
-    """sha256 (16 hex digits) of rcm_jax's numerical modules, its data files and the MJCF."""
+def code_digest(*subtrees: str) -> str:
+    """sha256 (16 hex digits) of the numeric layers' source (`NUMERIC_SUBTREES`), the packaged
+    data, the MJCF, and the extra package folders or files `subtrees` (relative to rcm_jax/,
+    e.g. "apps/sweep"). Content only: each file enters by its path inside the package and its
+    bytes, so a checkout's location does not matter."""
     h = hashlib.sha256()
-    files = [_PKG / f"{m}.py" for m in NUMERIC_MODULES] + sorted((_PKG / "data").glob("*.toml"))
+    files = [f for s in (*NUMERIC_SUBTREES, *sorted(set(subtrees))) for f in _files(s)]
     mjcf = _PKG.parent / "mjcf" / "lwr4plus.xml"
     if mjcf.exists():
         files.append(mjcf)
     for f in files:
-        h.update(f.name.encode())
+        name = f.relative_to(_PKG).as_posix() if f.is_relative_to(_PKG) else f.name
+        h.update(name.encode() + b"\0")
         h.update(f.read_bytes())
     return h.hexdigest()[:16]
 

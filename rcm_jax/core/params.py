@@ -18,6 +18,10 @@ import numpy as np
 
 N_JOINTS = 7
 
+# (7,) rad: the pose the thesis's closed-loop run (default scenario) converges to, with the RCM
+# point on the trocar at lambda_d = 0.5; a start "at the trocar" for scenarios, tests, benchmarks.
+Q_CONV = (-1.7549582, -2.0145941, 1.395171, -1.1897038, -0.80003202, -1.1183525, 0.0)
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)

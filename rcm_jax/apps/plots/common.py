@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -19,7 +19,7 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def _switches(ax, switch_times):
+def mark_switches(ax, switch_times):
     for ts in switch_times:
         ax.axvline(ts, color="0.6", lw=0.8, ls=":")
 
@@ -30,12 +30,12 @@ def rcm_error(path, t, e_rcm, e_t, switch_times=(), tol=1e-4):
     ax.semilogy(t, np.maximum(e_rcm, 1e-16), label=r"$|P_{trocar} - P_{RCM}|$")
     ax.semilogy(t, np.maximum(e_t, 1e-16), label=r"$|t_d - P_6|$ (extended task)", alpha=0.8)
     ax.axhline(tol, color="k", lw=0.8, ls="--", label=f"{tol:g} m")
-    _switches(ax, switch_times)
+    mark_switches(ax, switch_times)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("error [m]")
     ax.set_title("RCM and task error (thesis figs. 5.1-5.4)")
     ax.legend(fontsize=8)
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def lambda_plot(path, t, lam, lambda_d, lam_unweighted=None):
@@ -51,7 +51,7 @@ def lambda_plot(path, t, lam, lambda_d, lam_unweighted=None):
     ax.set_ylabel(r"$\lambda$")
     ax.set_title("Fraction of the tool above the trocar")
     ax.legend(fontsize=8)
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def angle_plot(path, t, gamma, gamma_d):
@@ -62,7 +62,7 @@ def angle_plot(path, t, gamma, gamma_d):
     ax.set_ylabel("penetration angle [deg]")
     ax.set_ylim(-90, 90)
     ax.legend(fontsize=8)
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def joints_plot(path, t, q, q_min, q_max, q_other=None, other_label=None):
@@ -79,7 +79,7 @@ def joints_plot(path, t, q, q_min, q_max, q_other=None, other_label=None):
         axes[0].legend(fontsize=7, loc="upper right")
     axes[-1].set_xlabel("t [s]")
     fig.suptitle("Joint positions (red: limits)")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def arm_pictures(path, chains, tools, trocar, titles):
@@ -101,4 +101,4 @@ def arm_pictures(path, chains, tools, trocar, titles):
         ax.set_ylabel("y [m]")
         ax.set_zlabel("z [m]")
         ax.set_title(title)
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rcm_jax.apps.plots.common import _save, plt
+from rcm_jax.apps.plots.common import plt, save_figure
 from rcm_jax.apps.sweep.run import read_table, store_sweep
 
 
@@ -104,7 +104,7 @@ def heatmap(path, header, rows, spec, sweep):
     ax.set_title(spec.get("title", f"{sweep.name}: {spec['metric']}"), fontsize=10)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7, loc="upper left", framealpha=0.6)
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def line(path, header, rows, spec, sweep):
@@ -137,7 +137,7 @@ def line(path, header, rows, spec, sweep):
     ax.set_title(spec.get("title", f"{sweep.name}: {spec['metric']}"), fontsize=10)
     if "group" in spec:
         ax.legend(fontsize=7)
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def plot_store(out: str | Path, log=print) -> list[Path]:
@@ -186,4 +186,4 @@ def _traces(path, arrays, header, rows):
     ax.set_xlabel("t [s]")
     ax.set_ylabel("force x [N] (dashed: applied)")
     ax.legend(fontsize=6)
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rcm_jax.apps.plots.common import _save, _switches, plt
+from rcm_jax.apps.plots.common import mark_switches, plt, save_figure
 
 
 def insertion(path, tr, switch_times):
@@ -26,8 +26,8 @@ def insertion(path, tr, switch_times):
     a2.set_xlabel("t [s]")
     a2.legend(fontsize=8)
     for ax in (a1, a2):
-        _switches(ax, switch_times[1:])
-    return _save(fig, Path(path))
+        mark_switches(ax, switch_times[1:])
+    return save_figure(fig, Path(path))
 
 
 def residuals(path, tr):
@@ -39,7 +39,7 @@ def residuals(path, tr):
     axes[0].legend(fontsize=7, loc="upper right")
     axes[0].set_title("External joint torque vs residual (figs. 6.1-6.7)")
     axes[-1].set_xlabel("t [s]")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def force_xy(path, tr):
@@ -56,7 +56,7 @@ def force_xy(path, tr):
     axes[2].legend(fontsize=8)
     axes[2].set_xlabel("t [s]")
     axes[0].set_title("External force vs estimate, and error (figs. 6.8-6.10)")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def profiles_grid(path, trb, labels):
@@ -72,7 +72,7 @@ def profiles_grid(path, trb, labels):
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
     fig.suptitle("Estimated vs real force (figs. 6.11-6.18)")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def contact(path, runs: dict, gains):
@@ -99,4 +99,4 @@ def contact(path, runs: dict, gains):
         for ax in (ax0, ax1, ax2):
             ax.legend(fontsize=6)
     fig.suptitle("Trocar contact with breathing, without and with reaction (figs. 6.19-6.20)")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))

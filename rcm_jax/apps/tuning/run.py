@@ -262,7 +262,7 @@ def run_tuning(
         bad_evals=0,
         wall_s=0.0,
         hash=cfg.source_hash,
-        code_hash=provenance.code_digest(),
+        code_hash=provenance.code_digest(*provenance.TUNING_CODE),
     )
     ckpt = Path(checkpoint) if checkpoint else None
     if ckpt and ckpt.exists():
@@ -270,10 +270,10 @@ def run_tuning(
             saved = pickle.load(fh)
         if saved["hash"] != cfg.source_hash:
             raise ValueError(f"{ckpt}: checkpoint belongs to another tuning file; remove it")
-        if saved.get("code_hash") != provenance.code_digest():
+        if saved.get("code_hash") != provenance.code_digest(*provenance.TUNING_CODE):
             raise ValueError(
                 f"{ckpt}: checkpoint was written by other rcm_jax code (code hash "
-                f"{saved.get('code_hash')}, this code {provenance.code_digest()}); resuming "
+                f"{saved.get('code_hash')}, this code {provenance.code_digest(*provenance.TUNING_CODE)}); resuming "
                 "would mix two versions of the loss: remove it to start again"
             )
         treedef = jax.tree_util.tree_structure(state["opt"])
@@ -436,7 +436,7 @@ def write_report(
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
     ax.legend()
-    plots._save(fig, out / "loss_curves.png")
+    plots.save_figure(fig, out / "loss_curves.png")
     keys = list(rows[0])
     lines = [
         "# Gain tuning through closed-loop rollouts",
