@@ -590,10 +590,10 @@ def run_sweep(
                 f"{out}: holds results of a different sweep file (hash {meta.get('sweep_hash')}, "
                 f"this file {sweep.digest}); use another --out or remove the directory"
             )
-        if meta.get("code_hash") != provenance.code_digest(*provenance.SWEEP_CODE):
+        if meta.get("code_hash") != (this_code := provenance.code_digest(*provenance.SWEEP_CODE)):
             raise ValueError(
                 f"{out}: was computed by other rcm_jax code (code hash {meta.get('code_hash')}, "
-                f"this code {provenance.code_digest(*provenance.SWEEP_CODE)}); resuming would mix results of two "
+                f"this code {this_code}); resuming would mix results of two "
                 "versions: use another --out or remove the directory"
             )
         size = int(meta["chunk"])

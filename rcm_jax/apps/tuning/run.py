@@ -270,10 +270,10 @@ def run_tuning(
             saved = pickle.load(fh)
         if saved["hash"] != cfg.source_hash:
             raise ValueError(f"{ckpt}: checkpoint belongs to another tuning file; remove it")
-        if saved.get("code_hash") != provenance.code_digest(*provenance.TUNING_CODE):
+        if saved.get("code_hash") != (this_code := provenance.code_digest(*provenance.TUNING_CODE)):
             raise ValueError(
                 f"{ckpt}: checkpoint was written by other rcm_jax code (code hash "
-                f"{saved.get('code_hash')}, this code {provenance.code_digest(*provenance.TUNING_CODE)}); resuming "
+                f"{saved.get('code_hash')}, this code {this_code}); resuming "
                 "would mix two versions of the loss: remove it to start again"
             )
         treedef = jax.tree_util.tree_structure(state["opt"])
