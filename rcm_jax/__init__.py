@@ -1,10 +1,39 @@
 """rcm_jax: programmable Remote Center of Motion for the KUKA LWR 4+ as batched, differentiable JAX.
 
 Pure functions take the arm parameters first and work on one arm; batch with `jax.vmap`.
+
+This module is the curated public API over three layers, each importing only those below it:
+
+- `rcm_jax.core`: pure functions of one arm (parameters, kinematics, dynamics, RCM law,
+  observer, force profiles, identification);
+- `rcm_jax.loop`: the closed loop (scenario, step, physics backends, rollouts, metrics, MJCF);
+- `rcm_jax.apps`: the applications (tuning, sweeps, benchmarks, experiments, plots, CLI).
+
+The core's names are imported here; the closed loop's load on first use (a module
+`__getattr__`), so `import rcm_jax` stays light and reads no file. Importing rcm_jax changes
+nothing in the process (no environment variable, no matplotlib backend, no x64). What the CLI
+sets up is one call each: `configure_xla_cpu()` (XLA's CPU flags; before the first JAX
+computation), `use_headless_matplotlib()` and the `matmul_precision()` context.
+
+The modules of the flat package that preceded the layers keep their old paths
+(`from rcm_jax import sim`, `from rcm_jax.metrics import batch_metrics`): each such path
+resolves to its module in the layers (`rcm_jax.loop.sim`, `rcm_jax.loop.metrics`).
 """
 
-# first: XLA reads its flags when it starts
-from rcm_jax.apps.runtime import XLA_CPU_FLAG
+from __future__ import annotations
+
+import importlib
+import importlib.abc
+import importlib.machinery
+import sys
+
+from rcm_jax.apps.runtime import (
+    XLA_CPU_FLAG,
+    XLA_CPU_FLAGS,
+    configure_xla_cpu,
+    matmul_precision,
+    use_headless_matplotlib,
+)
 from rcm_jax.core.dynamics import (
     beta,
     coriolis_matrix,
@@ -24,13 +53,33 @@ from rcm_jax.core.kinematics import (
     p6_p7,
     p6_p7_jacobians,
 )
+from rcm_jax.core.observer import (
+    ObserverState,
+    force_from_residual,
+    observer_init,
+    observer_update,
+)
 from rcm_jax.core.params import (
+    Q_CONV,
     ArmParams,
     inertia_consistency,
     load_params,
     lwr4plus,
     make_params,
     require_consistent,
+)
+from rcm_jax.core.profiles import (
+    ForceProfile,
+    TrocarContact,
+    breathing_heartbeat,
+    constant,
+    contact_force,
+    force_at,
+    no_contact,
+    no_force,
+    ramp,
+    sine,
+    square,
 )
 from rcm_jax.core.rcm import (
     ControlOptions,
@@ -48,23 +97,80 @@ from rcm_jax.core.rcm import (
     rcm_point_of,
     thesis_gains,
 )
-from rcm_jax.loop.kinematic_sim import KinematicLog, LambdaSchedule, simulate_kinematic
 
 __version__ = "0.1.0"
 
+# Public names loaded on first use: name -> the module that defines it.
+_LAZY = {
+    "physically_consistent": "rcm_jax.core.identification",  # pulls in optax
+    **dict.fromkeys(
+        ("KinematicLog", "LambdaSchedule", "simulate_kinematic"), "rcm_jax.loop.kinematic_sim"
+    ),
+    **dict.fromkeys(("Scenario", "load_scenario", "make_scenario"), "rcm_jax.loop.scenario"),
+    **dict.fromkeys(
+        ("Trajectory", "rollout", "simulate", "simulate_batch", "stack", "tile"),
+        "rcm_jax.loop.sim",
+    ),
+    **dict.fromkeys(("Metrics", "batch_metrics", "trajectory_metrics"), "rcm_jax.loop.metrics"),
+}
+
+# The flat package's modules (before the layers) -> their modules now.
+_FLAT_MODULES = {
+    "params": "rcm_jax.core.params",
+    "kinematics": "rcm_jax.core.kinematics",
+    "dynamics": "rcm_jax.core.dynamics",
+    "rcm": "rcm_jax.core.rcm",
+    "observer": "rcm_jax.core.observer",
+    "profiles": "rcm_jax.core.profiles",
+    "identification": "rcm_jax.core.identification",
+    "scenario": "rcm_jax.loop.scenario",
+    "sim": "rcm_jax.loop.sim",
+    "kinematic_sim": "rcm_jax.loop.kinematic_sim",
+    "metrics": "rcm_jax.loop.metrics",
+    "mjcf": "rcm_jax.loop.mjcf",
+    "progress": "rcm_jax.loop.progress",
+    "tune": "rcm_jax.apps.tuning.loss",
+    "tune_run": "rcm_jax.apps.tuning.run",
+    "sweep": "rcm_jax.apps.sweep",
+    "bench": "rcm_jax.apps.bench.suite",
+    "bench_ref": "rcm_jax.apps.bench.reference",
+    "experiments": "rcm_jax.apps.experiments",
+    "reproduce": "rcm_jax.apps.reproduce",
+    "plots": "rcm_jax.apps.plots.common",
+    "plots_sweep": "rcm_jax.apps.plots.sweep",
+    "plots_thesis": "rcm_jax.apps.plots.thesis",
+    "provenance": "rcm_jax.apps.provenance",
+    "cli": "rcm_jax.apps.cli",
+}
+
 __all__ = [
+    "Q_CONV",
     "XLA_CPU_FLAG",
+    "XLA_CPU_FLAGS",
     "ArmParams",
     "ControlOptions",
+    "ForceProfile",
     "KinematicLog",
     "LambdaSchedule",
+    "Metrics",
+    "ObserverState",
     "RCMGains",
     "RCMTarget",
+    "Scenario",
+    "Trajectory",
+    "TrocarContact",
+    "batch_metrics",
     "beta",
+    "breathing_heartbeat",
+    "configure_xla_cpu",
+    "constant",
+    "contact_force",
     "coriolis_matrix",
     "coriolis_torque",
     "crba",
     "dh_transform",
+    "force_at",
+    "force_from_residual",
     "forward_dynamics",
     "forward_kinematics",
     "geometric_jacobian",
@@ -72,11 +178,18 @@ __all__ = [
     "inertia_consistency",
     "joint_range_cost",
     "load_params",
+    "load_scenario",
     "lwr4plus",
     "make_params",
+    "make_scenario",
     "mass_matrix",
     "mass_matrix_dot_qd",
     "mass_matrix_ne",
+    "matmul_precision",
+    "no_contact",
+    "no_force",
+    "observer_init",
+    "observer_update",
     "p6_p7",
     "p6_p7_jacobians",
     "p6_target",
@@ -84,6 +197,7 @@ __all__ = [
     "physically_consistent",
     "pinv_dls",
     "pinv_exact",
+    "ramp",
     "rcm_control",
     "rcm_jacobian",
     "rcm_jacobian_of",
@@ -91,15 +205,55 @@ __all__ = [
     "rcm_point_of",
     "require_consistent",
     "rnea",
+    "rollout",
+    "simulate",
+    "simulate_batch",
     "simulate_kinematic",
+    "sine",
+    "square",
+    "stack",
     "thesis_gains",
+    "tile",
+    "trajectory_metrics",
+    "use_headless_matplotlib",
 ]
 
 
-def __getattr__(name):
-    # physically_consistent pulls in optax; import lazily.
-    if name == "physically_consistent":
-        from rcm_jax.core.identification import physically_consistent
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+    elif name in _FLAT_MODULES:
+        value = importlib.import_module(_FLAT_MODULES[name])
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value  # looked up once
+    return value
 
-        return physically_consistent
-    raise AttributeError(name)
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
+
+class _FlatModuleFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Answers `import rcm_jax.sim` (and `from rcm_jax.sim import ...`) of the flat package's
+    module names with the layered module itself (`rcm_jax.loop.sim`, the same object); it finds
+    nothing else. Sits last on `sys.meta_path`, behind the ordinary finders."""
+
+    def find_spec(self, fullname, path=None, target=None):
+        package, _, name = fullname.rpartition(".")
+        if package != __name__ or name not in _FLAT_MODULES:
+            return None
+        return importlib.machinery.ModuleSpec(fullname, self)
+
+    def create_module(self, spec):
+        return None  # a placeholder module, replaced in `exec_module`
+
+    def exec_module(self, module):
+        # The import system returns what sys.modules holds once a module has executed, so the
+        # old path gets the layered module object (its own __spec__ untouched).
+        target = _FLAT_MODULES[module.__name__.rpartition(".")[2]]
+        sys.modules[module.__name__] = importlib.import_module(target)
+
+
+if not any(type(f).__name__ == "_FlatModuleFinder" for f in sys.meta_path):  # once per process
+    sys.meta_path.append(_FlatModuleFinder())

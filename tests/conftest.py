@@ -7,6 +7,12 @@ import jax
 import numpy as np
 import pytest
 
+import rcm_jax
+
+# Before any test computes (importing JAX or rcm_jax starts nothing): XLA reads its flags once,
+# and without them the MJX rollouts run ~680x slower on this CPU. The CLI makes the same call.
+rcm_jax.configure_xla_cpu()
+
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "float32: run this test in JAX's default float32")
@@ -37,11 +43,11 @@ def rng():
 
 
 def random_states(rng, params, n):
-    """n random (q, qd, qdd) inside the joint and velocity limits, float64 NumPy."""
-    q = rng.uniform(np.asarray(params.q_min), np.asarray(params.q_max), (n, 7))
-    qd = rng.uniform(-1, 1, (n, 7)) * np.asarray(params.qd_max)
-    qdd = rng.uniform(-5, 5, (n, 7))
-    return q, qd, qdd
+    """n random (q, qd, qdd) inside the joint and velocity limits, float64 NumPy (the bench's
+    states, drawn from `rng` within `params`' limits)."""
+    from rcm_jax.apps.bench.reference.data import random_states as draw
+
+    return draw(n, rng, params)
 
 
 def pinocchio_model(params):

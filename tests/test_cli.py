@@ -1,4 +1,5 @@
-"""`rcm-jax` commands run their float32 matrix products at full precision.
+"""`rcm-jax` sets up the process before a command, and runs its float32 matrix products at full
+precision.
 
 On a GPU, XLA's default precision runs float32 dots in TF32; on an H100 that moved the bench
 rollout 50x further from the float64 reference (results/bench/gpu.md). The CPU ignores the
@@ -11,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from rcm_jax.apps import cli
+from rcm_jax.apps import cli, runtime
 
 
 def _lowered_dot() -> str:
@@ -22,9 +23,13 @@ def _lowered_dot() -> str:
 def test_matmul_precision_marks_dots_highest(monkeypatch):
     monkeypatch.delenv("JAX_DEFAULT_MATMUL_PRECISION", raising=False)
     assert "HIGHEST" not in _lowered_dot()
-    with cli.matmul_precision():
+    with runtime.matmul_precision():
         assert "HIGHEST" in _lowered_dot()
     assert "HIGHEST" not in _lowered_dot()  # scoped: restored after the command
+
+
+def test_the_cli_name_is_the_runtime_function():
+    assert cli.matmul_precision is runtime.matmul_precision
 
 
 def test_every_command_runs_inside_it(monkeypatch):
@@ -40,8 +45,19 @@ def test_every_command_runs_inside_it(monkeypatch):
     assert "HIGHEST" in seen["hlo"]
 
 
+def test_main_sets_up_the_process_before_the_command(monkeypatch):
+    """XLA's CPU flags and the headless matplotlib backend come from `main`, never from an
+    import (tests/test_xla_flags.py), and before the command's first computation."""
+    calls = []
+    monkeypatch.setattr(runtime, "configure_xla_cpu", lambda: calls.append("xla"))
+    monkeypatch.setattr(runtime, "use_headless_matplotlib", lambda: calls.append("matplotlib"))
+    monkeypatch.setattr(cli, "_cmd_consistent", lambda args: calls.append("command") or 0)
+    assert cli.main(["consistent"]) == 0
+    assert calls == ["xla", "matplotlib", "command"]
+
+
 @pytest.mark.parametrize("value", ["default", "tensorfloat32"])
 def test_the_environment_variable_wins(monkeypatch, value):
     monkeypatch.setenv("JAX_DEFAULT_MATMUL_PRECISION", value)
-    with cli.matmul_precision():
+    with runtime.matmul_precision():
         assert "HIGHEST" not in _lowered_dot()

@@ -13,7 +13,10 @@ import pytest
 from conftest import random_states
 
 import rcm_jax
+from rcm_jax.apps.cli import main
+from rcm_jax.core import identification
 from rcm_jax.core.identification import physically_consistent
+from rcm_jax.loop import mjcf
 from rcm_jax.loop.mjcf import load_model, mjcf_xml, model_path
 
 N_STATES = 16
@@ -65,6 +68,31 @@ def test_regenerated_mjcf_equals_committed(consistent, committed_path):
     with jax.enable_x64(True):
         text = mjcf_xml(fitted)
     _assert_same_tree(ET.fromstring(text), ET.parse(committed_path).getroot())
+
+
+@pytest.fixture
+def fit_once(consistent, monkeypatch):
+    """The module's fit stands in for the ~10 s one of `consistent_mjcf_xml` (same call)."""
+    _, fitted, report = consistent
+    monkeypatch.setattr(identification, "physically_consistent", lambda p, **kw: (fitted, report))
+
+
+def test_mjcf_command_writes_the_committed_model(fit_once, committed_path, tmp_path, capsys):
+    out = tmp_path / "models" / "lwr4plus.xml"
+    assert main(["mjcf", "--out", str(out)]) == 0
+    _assert_same_tree(ET.parse(out).getroot(), ET.parse(committed_path).getroot())
+    assert sorted(p.name for p in out.parent.iterdir()) == ["lwr4plus.xml"]  # no temporary left
+    assert capsys.readouterr().out.startswith(f"wrote {out}: ")
+
+
+def test_load_model_without_the_committed_file_regenerates_it(fit_once, monkeypatch):
+    committed = load_model()
+    monkeypatch.setattr(mjcf, "model_path", lambda: None)
+    regenerated = load_model()
+    assert regenerated.nbody == committed.nbody == 9
+    np.testing.assert_allclose(regenerated.body_mass, committed.body_mass, rtol=1e-12)
+    np.testing.assert_allclose(regenerated.body_inertia, committed.body_inertia, rtol=1e-9)
+    np.testing.assert_array_equal(regenerated.jnt_range, committed.jnt_range)
 
 
 def test_mj_inverse_equals_rnea_of_table(params, rng):

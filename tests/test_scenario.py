@@ -260,6 +260,25 @@ def test_validation_accepts_edge_values():
     }
 
 
+def test_reach_check_reads_the_arm_geometry():
+    # the lengths the check uses come from the parameters; these are their values
+    from rcm_jax.core.params import lwr4plus
+
+    p = lwr4plus()  # float64 under the autouse x64 fixture
+    assert float(p.T_world_base[2, 3]) == 0.3105  # base height (eq. 5.8)
+    assert float(p.tool_offset) == 0.078 + 0.23  # P6 to the tool tip
+    assert float(p.d[2] + p.d[4]) == 0.4 + 0.39  # shoulder to wrist
+    # P6 at lambda_d = 0.5 and gamma = 60 deg, level with the shoulder: its distance from the
+    # shoulder is x - 0.5 L cos(gamma); 1 mm inside the reach passes, 1 mm outside fails
+    L, g = 0.078 + 0.23, math.radians(60.0)
+    z = 0.3105 - 0.5 * L * math.sin(g)
+    x_edge = 0.79 + 0.5 * L * math.cos(g)
+    task = {"lambda0": 0.5, "lambda_schedule": [0.5], "gamma_deg": 60.0}
+    validate({"task": {**task, "trocar_world": [x_edge - 1e-3, 0.0, z]}})
+    with pytest.raises(ValueError, match=r"P6 would lie 0\.791 m .* \(reach 0\.79 m\)$"):
+        validate({"task": {**task, "trocar_world": [x_edge + 1e-3, 0.0, z]}})
+
+
 def test_error_source_names_the_document():
     with pytest.raises(ValueError, match=r"^sweep-7: task\.lambda0"):
         make_scenario({"task": {"lambda0": 2.0}}, source="sweep-7")

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rcm_jax.apps.sweep import run as sw
+from rcm_jax.apps import sweep as sw
+from rcm_jax.apps.sweep import execute
 
 pytestmark = pytest.mark.float32  # the sweep runs in the default float32, like the CLI
 
@@ -94,10 +95,10 @@ def full(tmp_path_factory):
     """The tiny sweep run uninterrupted: 8 members in 3 chunks (3 + 3 + 2, the last padded)."""
     tmp = tmp_path_factory.mktemp("full")
     path = _write(tmp)
-    before = sw._chunk_jit._cache_size()
+    before = execute.chunk_jit._cache_size()
     result = sw.run_sweep(sw.load_sweep(path), out=tmp / "out", log=_quiet, stream=io.StringIO())
     return dict(
-        path=path, out=tmp / "out", result=result, compiles=sw._chunk_jit._cache_size() - before
+        path=path, out=tmp / "out", result=result, compiles=execute.chunk_jit._cache_size() - before
     )
 
 
@@ -263,8 +264,8 @@ def test_plot_redraws_from_the_store_without_simulating(full, monkeypatch, tmp_p
     def boom(*a, **k):
         raise AssertionError("plot must not simulate")
 
-    monkeypatch.setattr(sw, "_chunk_jit", boom)
-    monkeypatch.setattr(sw.sim, "run", boom)
+    monkeypatch.setattr(execute, "chunk_jit", boom)
+    monkeypatch.setattr(execute.sim, "run", boom)
     from rcm_jax.apps.plots.sweep import plot_store
 
     paths = plot_store(full["out"], log=_quiet)
@@ -391,3 +392,57 @@ def test_reproduce_takes_the_fragment_as_its_defaults():
     sc = make({"control": {"K_rcm": [0.5] * 3}})
     np.testing.assert_allclose(sc.gains.K_rcm, 0.5)
     np.testing.assert_allclose(sc.K_0, 40.0)
+
+
+# --------------------------------------------------------------------------------------------
+# the package: chunk sizing from the trajectory's shapes, provenance, module boundaries
+
+
+def test_the_default_chunk_is_sized_from_the_trajectory_shapes():
+    s = sw.load_sweep(text=TINY.replace("chunk = 3", "chunk = 0\nmemory_mb = 0.05"))
+    # 10 logged samples (0.1 s, dt 1 ms, every 10th) of 65 numbers (t 1, q 7, qd 7, lam 1,
+    # lambda_d 1, p_rcm, trocar_ref, trocar_true, f_ext, f_hat, f_hat_sensor 3 each,
+    # wrench_hat 6, tau_ext, residual, tau_cmd 7 each, e_rcm, e_task, diverged 1 each),
+    # 4 bytes each, three copies (trajectory, metrics pass, transfer)
+    assert sw.per_member_bytes(s.base) == 10 * 65 * 4 * 3
+    assert sw.default_chunk(s, 1) == int(0.05e6 / (10 * 65 * 4 * 3)) == 6
+    assert sw.default_chunk(s, 4) == 4  # a multiple of the devices
+    assert sw.default_chunk(sw.load_sweep(text=TINY), 4) == 3  # an explicit chunk wins
+
+
+def test_store_provenance_covers_the_modules_that_decide_its_contents():
+    from rcm_jax.apps import provenance
+
+    folder = ROOT / "rcm_jax" / "apps" / "sweep"
+    modules = {f"apps/sweep/{p.name}" for p in folder.glob("*.py")}
+    # everything but the progress bar and the re-exports decides numbers or table contents
+    assert set(provenance.SWEEP_CODE) == modules - {
+        "apps/sweep/progress.py",
+        "apps/sweep/__init__.py",
+    }
+
+
+def test_sweep_modules_use_no_private_name_of_another_module():
+    import ast
+
+    folder = ROOT / "rcm_jax" / "apps" / "sweep"
+    bad = []
+    for path in sorted(folder.glob("*.py")):
+        tree = ast.parse(path.read_text())
+        modules = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module != "__future__":
+                bad += [f"{path.name}: {a.name}" for a in node.names if a.name.startswith("_")]
+                modules |= {a.asname or a.name for a in node.names}
+            elif isinstance(node, ast.Import):
+                modules |= {a.asname or a.name.split(".")[0] for a in node.names}
+        for node in ast.walk(tree):
+            if (
+                isinstance(node, ast.Attribute)
+                and isinstance(node.value, ast.Name)
+                and node.value.id in modules
+                and node.attr.startswith("_")
+                and not node.attr.startswith("__")
+            ):
+                bad.append(f"{path.name}: {node.value.id}.{node.attr}")
+    assert not bad

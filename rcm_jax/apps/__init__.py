@@ -1,1 +1,12 @@
-"""TODO"""
+"""The applications, the top layer: what writes files, draws and sets up the process.
+
+Gain tuning (`tuning`), sweeps and their result store (`sweep`), benchmarks and their
+references (`bench`), the thesis experiments (`experiments`, `reproduce`), figures (`plots`),
+provenance of result stores, file writing (`files`), the process set-up (`runtime`: XLA flags,
+matplotlib backend, matmul precision), the text progress bar (`progress`) and the CLI (`cli`).
+
+May import: anything below (`rcm_jax.core`, `rcm_jax.loop`), the applications' own modules,
+and their dependencies (matplotlib, optax, Pinocchio for benchmarks); never `rcm_jax` itself
+(tests/test_layers.py checks it). The process-wide settings are functions the CLI calls, never
+effects of an import.
+"""

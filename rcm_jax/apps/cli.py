@@ -6,6 +6,11 @@ from __future__ import annotations
 import argparse
 import sys
 
+from rcm_jax.apps import runtime
+
+# the context every command runs in; its home is `rcm_jax.apps.runtime` (kept here for callers)
+matmul_precision = runtime.matmul_precision
+
 
 def _cmd_demo(args) -> int:
     from rcm_jax.apps.experiments import run_kinematic
@@ -39,6 +44,7 @@ def _cmd_simulate(args) -> int:
     import jax
     import numpy as np
 
+    from rcm_jax.apps.progress import TextBar
     from rcm_jax.core.params import lwr4plus
     from rcm_jax.loop import progress
     from rcm_jax.loop.metrics import trajectory_metrics
@@ -48,7 +54,7 @@ def _cmd_simulate(args) -> int:
     sc = load_scenario(args.scenario)
     if args.backend:
         sc = sc.replace(backend=args.backend)
-    progress.set_reporter(progress.TextBar(Path(args.scenario).stem))
+    progress.set_reporter(TextBar(Path(args.scenario).stem))
     traj = jax.tree_util.tree_map(np.asarray, simulate(sc, progress=True))
     progress.set_reporter(None)
     p = lwr4plus()
@@ -65,7 +71,7 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from rcm_jax.apps.sweep.run import load_sweep, run_sweep
+    from rcm_jax.apps.sweep import load_sweep, run_sweep
 
     sweep = load_sweep(args.file, gains=args.gains)
     result = run_sweep(sweep, out=args.out, chunk=args.chunk, max_chunks=args.max_chunks)
@@ -87,20 +93,16 @@ def _cmd_plot(args) -> int:
 
 def _cmd_bench(args) -> int:
     import shlex
-    from pathlib import Path
 
     from rcm_jax.apps.bench.suite import run_bench
+    from rcm_jax.apps.files import atomic_write
 
     command = "rcm-jax bench " + " ".join(shlex.quote(a) for a in args.argv)
 
     def write(lines):
         text = "\n".join(["# rcm-jax bench", "", f"Command: `{command}`", "", *lines]) + "\n"
-        if args.out:
-            out = Path(args.out)
-            out.parent.mkdir(parents=True, exist_ok=True)
-            tmp = out.with_suffix(".tmp")
-            tmp.write_text(text)
-            tmp.replace(out)
+        if args.out:  # rewritten after each part: an interrupted run leaves the parts so far
+            atomic_write(args.out, text)
         return text
 
     print(write(run_bench(args, partial=write)))
@@ -113,7 +115,7 @@ def _cmd_tune(args) -> int:
     import time
     from pathlib import Path
 
-    from rcm_jax.apps.tuning.run import load_tune_config, random_search, run_tuning, write_report
+    from rcm_jax.apps.tuning import load_tune_config, random_search, run_tuning, write_report
 
     cfg = load_tune_config(args.file)
     out = Path(args.out)
@@ -128,9 +130,11 @@ def _cmd_tune(args) -> int:
 
 
 def _cmd_mjcf(args) -> int:
-    from rcm_jax.loop.mjcf import write_mjcf
+    from rcm_jax.apps.files import atomic_write
+    from rcm_jax.loop.mjcf import consistent_mjcf_xml
 
-    path, report = write_mjcf(args.out, trocar_world=tuple(args.trocar))
+    text, report = consistent_mjcf_xml(trocar_world=tuple(args.trocar))
+    path = atomic_write(args.out, text)
     print(f"wrote {path}: {report.describe()}")
     return 0
 
@@ -155,26 +159,11 @@ def _cmd_consistent(args) -> int:
     return 0
 
 
-def matmul_precision():
-    """The context every command runs in: float32 matrix products at full float32 precision.
-
-    XLA's default on NVIDIA GPUs runs float32 dots in TF32 (10-bit mantissa). Measured on an
-    H100 (`results/bench/gpu.md`): the bench rollout, 1 s at batch 1024, then ends 2.4e-4 rad
-    from the float64 CPU reference, against 4.8e-6 rad at full precision, for the same throughput.
-    On the CPU the setting changes nothing. JAX_DEFAULT_MATMUL_PRECISION, when set, wins. Code
-    that imports rcm_jax's functions into its own jit can do the same with
-    `jax.default_matmul_precision("highest")`."""
-    import contextlib
-    import os
-
-    import jax
-
-    if os.environ.get("JAX_DEFAULT_MATMUL_PRECISION"):
-        return contextlib.nullcontext()
-    return jax.default_matmul_precision("highest")
-
-
 def main(argv=None) -> int:
+    """Parse `argv` (default `sys.argv[1:]`) and run the command; returns the exit status.
+
+    Before the command, the process gets XLA's CPU flags and matplotlib's headless backend
+    (`rcm_jax.apps.runtime`); the command runs at full float32 matmul precision."""
     parser = argparse.ArgumentParser(prog="rcm-jax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -264,8 +253,10 @@ def main(argv=None) -> int:
 
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)[1:]
+    runtime.configure_xla_cpu()  # before the command's first JAX computation starts XLA
+    runtime.use_headless_matplotlib()
     try:
-        with matmul_precision():
+        with runtime.matmul_precision():
             return args.func(args)
     except (ValueError, FileNotFoundError) as err:
         print(f"rcm-jax {args.command}: error: {err}", file=sys.stderr)

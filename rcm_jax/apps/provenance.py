@@ -20,8 +20,8 @@ _PKG = Path(__file__).resolve().parents[1]
 # so editing them invalidates nothing; a store adds the folder of its own application (a sweep
 # store `apps/sweep`, a tuning checkpoint `apps/tuning`).
 NUMERIC_SUBTREES = ("core", "loop", "data")
-SWEEP_CODE = ("apps/sweep",)
-TUNING_CODE = ("apps/tuning",)
+SWEEP_CODE = tuple(f"apps/sweep/{m}.py" for m in ("spec", "members", "execute", "store", "run"))
+TUNING_CODE = tuple(f"apps/tuning/{m}.py" for m in ("config", "loss", "run"))
 
 
 def _files(subtree: str) -> list[Path]:

@@ -16,6 +16,7 @@ import jax
 import numpy as np
 
 from rcm_jax.apps.plots import thesis as plots_thesis
+from rcm_jax.apps.progress import TextBar
 from rcm_jax.core import profiles
 from rcm_jax.core.params import lwr4plus, thesis_scenario_table
 from rcm_jax.loop import progress
@@ -93,7 +94,7 @@ def run_reproduce(
     timings: dict[str, float] = {}
 
     def bar(label):
-        progress.set_reporter(progress.TextBar(label))
+        progress.set_reporter(TextBar(label))
 
     # ---- 5.1-5.4: RCM convergence from q0 = 0 and insertion, closed loop -----------------
     tt = time.perf_counter()

@@ -1,10 +1,26 @@
-"""XLA flags that rcm_jax sets when it is imported (before XLA starts)."""
+"""The process settings rcm_jax's commands run under, as explicit functions (nothing at import).
 
+- `configure_xla_cpu()`: XLA CPU flags that the closed loop needs on the measured jaxlib
+  (the `mjx` rollout runs 680x slower without them). XLA reads `XLA_FLAGS` once, when its first
+  backend starts: call it before any JAX computation.
+- `use_headless_matplotlib()`: matplotlib's file-only backend (Agg), for figures written by a
+  command on a machine without a display.
+- `matmul_precision()`: the context of full-float32 matrix products that every command runs in.
+
+The CLI (`rcm_jax.apps.cli.main`) calls the first two before any computation and runs each
+command inside the third; library users call whichever they want themselves.
+"""
+
+from __future__ import annotations
+
+import contextlib
 import os
+import sys
+import warnings
 
-# XLA's CPU backend flags that rcm_jax sets (see `_xla_cpu_flags`), and the jaxlib versions they
-# were measured with: XLA aborts the process on a flag it does not know, so no other version
-# gets them. jaxlib 0.11.2 (the GPU machine's, 2026-12-15) aborts on the first ("Unknown flag in
+# XLA's CPU backend flags that `configure_xla_cpu` sets, and the jaxlib versions they were
+# measured with: XLA aborts the process on a flag it does not know, so no other version gets
+# them. jaxlib 0.11.2 (the GPU machine's, 2026-12-15) aborts on the first ("Unknown flag in
 # XLA_FLAGS") and knows the second; whether 0.11 still needs the second was not measured.
 XLA_CPU_FLAGS = (
     "--xla_cpu_use_fusion_emitters=false",
@@ -14,10 +30,25 @@ XLA_CPU_FLAG = " ".join(XLA_CPU_FLAGS)
 _XLA_CPU_FLAG_JAXLIB = ((0, 10), (0, 11))
 
 
-def _xla_cpu_flags() -> bool:
-    """Append `XLA_CPU_FLAGS` to XLA_FLAGS, each unless XLA_FLAGS names it already; nothing if
-    RCM_JAX_NO_XLA_FLAGS is set or jaxlib is not a measured version. Measured on jaxlib 0.10.2
-    (2-core CPU):
+def _backend_started() -> bool:
+    """Whether JAX has started an XLA backend in this process (XLA has then read its flags)."""
+    if "jax" not in sys.modules:  # no JAX yet: nothing can have started
+        return False
+    try:
+        from jax._src import xla_bridge  # no public query exists (JAX 0.10)
+
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):  # another JAX: assume not, as before this check
+        return False
+
+
+def configure_xla_cpu() -> bool:
+    """Append `XLA_CPU_FLAGS` to the environment's `XLA_FLAGS`, for this process and the ones
+    it starts. Returns whether a flag was added.
+
+    Each flag is added unless `XLA_FLAGS` names it already (a flag you set yourself wins, with
+    either value); nothing is added if `RCM_JAX_NO_XLA_FLAGS` is set or jaxlib is not a measured
+    version (XLA aborts on a flag it does not know). Measured on jaxlib 0.10.2 (2-core CPU):
 
     - With the CPU backend's newer fusion emitters, the MJX step in a `lax.scan` of more than
       one iteration compiled to fusions that recompute their operands many times over: 143 ms
@@ -27,8 +58,11 @@ def _xla_cpu_flags() -> bool:
       1024 members over 100 steps never returned (5 of 5 tries; 3 of 3 ran without it, at the
       same speed).
 
-    XLA reads the flags when it first starts, so they take effect only if rcm_jax is imported
-    before any JAX computation has run. Returns whether a flag was added here."""
+    XLA reads its flags once, when the first JAX computation starts its backend: call this
+    before that (importing rcm_jax or JAX starts nothing). Called later, it still sets the
+    variable (subprocesses inherit it) and warns (`RuntimeWarning`) that this process keeps
+    XLA's defaults.
+    """
     flags = os.environ.get("XLA_FLAGS", "")
     if os.environ.get("RCM_JAX_NO_XLA_FLAGS"):
         return False
@@ -45,7 +79,38 @@ def _xla_cpu_flags() -> bool:
     if not add:
         return False
     os.environ["XLA_FLAGS"] = " ".join([flags, *add]).strip()
+    if _backend_started():
+        warnings.warn(
+            "rcm_jax.configure_xla_cpu: JAX's backend has already started, so this process "
+            f"keeps XLA's defaults; {' '.join(add)} take effect only in processes started from "
+            "now on. Call it before the first JAX computation.",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     return True
 
 
-_xla_cpu_flags()
+def use_headless_matplotlib() -> None:
+    """Select matplotlib's Agg backend (figures to files, no display needed).
+
+    Replaces the process's backend (a notebook's inline one, say): the CLI calls it, the plot
+    modules never do."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+
+
+def matmul_precision():
+    """The context every command runs in: float32 matrix products at full float32 precision.
+
+    XLA's default on NVIDIA GPUs runs float32 dots in TF32 (10-bit mantissa). Measured on an
+    H100 (`results/bench/gpu.md`): the bench rollout, 1 s at batch 1024, then ends 2.4e-4 rad
+    from the float64 CPU reference, against 4.8e-6 rad at full precision, for the same throughput.
+    On the CPU the setting changes nothing. JAX_DEFAULT_MATMUL_PRECISION, when set, wins. Code
+    that imports rcm_jax's functions into its own jit can use this context too (it is
+    `jax.default_matmul_precision("highest")`)."""
+    import jax
+
+    if os.environ.get("JAX_DEFAULT_MATMUL_PRECISION"):
+        return contextlib.nullcontext()
+    return jax.default_matmul_precision("highest")

@@ -4,36 +4,39 @@ Joint-space model (eq. 2.23): `B(q) qdd + c(q, qd) + g(q) + F_v qd = tau + J_c^T
 All quantities in the base frame; gravity defaults to `params.gravity_base`. One arm per call;
 batch with `jax.vmap`. Recursions run over the 7 links, unrolled at trace time; each call recomputes
 everything from the state (the thesis's C++ cached the first call's rotations; see DESIGN.md).
+
+Every kernel that reads the arm's geometry takes `kin=`, the `Kinematics` pass at q (see
+`rcm_jax.core.kinematics.kinematics`), so that a caller evaluating several kernels at one
+configuration computes its kinematics once; without it, the kernel computes it.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
-from rcm_jax.core.kinematics import forward_kinematics, point_jacobian
+from rcm_jax.core.kinematics import Kinematics, kinematics, kinematics_of, point_jacobian
 from rcm_jax.core.params import ArmParams, check_shape
 
 
-def _link_geometry(params: ArmParams, q):
-    """Joint axes z_{i-1}, joint points o_{i-1}, link origins o_i, COMs and world inertias."""
-    frames = forward_kinematics(params, q)
-    R = frames[1:, :3, :3]  # (7, 3, 3) rotation base <- frame i
-    z = frames[:7, :3, 2]  # axis of joint i
-    o_prev = frames[:7, :3, 3]  # origin o_{i-1} (on the axis of joint i)
-    o = frames[1:, :3, 3]  # origin o_i
-    c = o + jnp.einsum("ijk,ik->ij", R, params.com)  # centres of mass, base frame
-    inertia = jnp.einsum("iab,ibc,idc->iad", R, params.inertia, R)  # about COM, base axes
-    return z, o_prev, o, c, inertia
-
-
-def rnea(params: ArmParams, q, qd, qdd, gravity=None, friction: bool = True) -> jax.Array:
+def rnea(
+    params: ArmParams,
+    q,
+    qd,
+    qdd,
+    gravity=None,
+    friction: bool = True,
+    kin: Kinematics | None = None,
+) -> jax.Array:
     """Inverse dynamics by recursive Newton-Euler (eq. 2.19-2.22), in the base frame.
 
     Args:
         q: (7,) rad; qd: (7,) rad/s; qdd: (7,) rad/s^2.
         gravity: (3,) m/s^2 in the base frame; None for `params.gravity_base`.
         friction: include viscous friction `eta_i qd_i` (eq. 2.22).
+        kin: the kinematics pass at q (of these params), if the caller has it.
     Returns:
         tau: (7,) N*m, `B qdd + c + g (+ F_v qd)`.
     """
@@ -42,7 +45,8 @@ def rnea(params: ArmParams, q, qd, qdd, gravity=None, friction: bool = True) -> 
     qdd = check_shape("qdd", qdd, (7,))
     g = params.gravity_base if gravity is None else check_shape("gravity", gravity, (3,))
     with jax.named_scope("rnea"):
-        z, o_prev, o, c, inertia = _link_geometry(params, q)
+        k = kinematics_of(params, q, kin)
+        z, o_prev, o, c, inertia = k.axes, k.joint_origins, k.link_origins, k.coms, k.inertias
         # Forward recursion: angular velocity/acceleration and linear acceleration of o_i.
         w = jnp.zeros(3, q.dtype)
         wd = jnp.zeros(3, q.dtype)
@@ -109,15 +113,17 @@ def _spatial_inertia(mass, c, inertia_com) -> jax.Array:
     return jnp.concatenate([top, bottom], axis=0)
 
 
-def crba(params: ArmParams, q) -> jax.Array:
+def crba(params: ArmParams, q, kin: Kinematics | None = None) -> jax.Array:
     """B(q) by the composite-rigid-body algorithm: (7, 7) kg*m^2, symmetric positive definite.
 
     Spatial quantities in the base frame: joint motion axes `s_j = [z_{j-1}; o_{j-1} x z_{j-1}]`,
     composite inertias of links j..7 `I^c_j`, and `B_ij = s_i^T I^c_{max(i,j)} s_j`.
+    `kin`: the kinematics pass at q (of these params), if the caller has it.
     """
     q = check_shape("q", q, (7,))
     with jax.named_scope("crba"):
-        z, o_prev, _, c, inertia = _link_geometry(params, q)
+        k = kinematics_of(params, q, kin)
+        z, o_prev, c, inertia = k.axes, k.joint_origins, k.coms, k.inertias
         spatial = jax.vmap(_spatial_inertia)(params.mass, c, inertia)  # (7, 6, 6)
         composite = jnp.cumsum(spatial[::-1], axis=0)[::-1]  # I^c_j = sum_{k >= j} I_k
         s = jnp.concatenate([z, jnp.cross(o_prev, z)], axis=1)  # (7, 6)
@@ -130,12 +136,32 @@ def crba(params: ArmParams, q) -> jax.Array:
 mass_matrix = crba
 
 
-def mass_matrix_dot_qd(params: ArmParams, q, qd) -> jax.Array:
-    """Bdot(q, qd) qd: (7,) N*m, by forward-mode differentiation `jax.jvp` of B along qd."""
+class MassMatrixPass(NamedTuple):
+    """B(q) and its time derivative along qd, with the kinematics pass they came from."""
+
+    kin: Kinematics  # the kinematics pass at q
+    B: jax.Array  # (7, 7) kg*m^2, B(q)
+    Bdot: jax.Array  # (7, 7) kg*m^2/s, dB/dt = sum_k dB/dq_k qd_k
+
+
+def mass_matrix_and_derivative(params: ArmParams, q, qd) -> MassMatrixPass:
+    """B(q), Bdot(q, qd) and the kinematics pass at q in one forward-mode pass (`jax.jvp` of
+    kinematics + CRBA along qd): the primal half of the jvp is the one kinematics pass and B,
+    the tangent half Bdot, so a caller needing all three computes the chain once."""
     q = check_shape("q", q, (7,))
     qd = check_shape("qd", qd, (7,))
-    _, Bdot = jax.jvp(lambda x: crba(params, x), (q,), (qd,))
-    return Bdot @ qd
+
+    def kin_and_B(x):
+        k = kinematics(params, x)
+        return k, crba(params, x, kin=k)
+
+    (kin, B), (_, Bdot) = jax.jvp(kin_and_B, (q,), (qd,))
+    return MassMatrixPass(kin, B, Bdot)
+
+
+def mass_matrix_dot_qd(params: ArmParams, q, qd) -> jax.Array:
+    """Bdot(q, qd) qd: (7,) N*m, by forward-mode differentiation `jax.jvp` of B along qd."""
+    return mass_matrix_and_derivative(params, q, qd).Bdot @ qd
 
 
 def coriolis_matrix(params: ArmParams, q, qd) -> jax.Array:
@@ -174,6 +200,7 @@ def forward_dynamics(
     point_local=None,
     gravity=None,
     implicit_damping=None,
+    kin: Kinematics | None = None,
 ) -> jax.Array:
     """Joint accelerations from eq. 2.23: `B qdd + c + g + F_v qd = tau + J_c^T f_ext`.
 
@@ -183,22 +210,24 @@ def forward_dynamics(
             `point_local` (3,) m of DH frame `link` (default: the frame origin).
         implicit_damping: (7,) N*m*s/rad, `h D` of a linearly-implicit Euler step: solves
             `(B + h D) qdd = rhs`, which keeps stiff joint friction stable (None: plain B).
+        kin: the kinematics pass at q (of these params), if the caller has it; the bias
+            torques, the contact Jacobian and B all read it.
     Returns:
         qdd: (7,) rad/s^2.
     """
     q = check_shape("q", q, (7,))
     tau = check_shape("tau", tau, (7,))
-    rhs = tau - rnea(params, q, qd, jnp.zeros_like(q), gravity)
+    kin = kinematics_of(params, q, kin)
+    rhs = tau - rnea(params, q, qd, jnp.zeros_like(q), gravity, kin=kin)
     if f_ext is not None:
         f_ext = check_shape("f_ext", f_ext, (3,))
-        frames = forward_kinematics(params, q)
-        T = frames[link]
+        T = kin.frames[link]
         if point_local is None:
             point = T[:3, 3]
         else:
             point = T[:3, :3] @ check_shape("point_local", point_local, (3,)) + T[:3, 3]
-        rhs = rhs + point_jacobian(frames, link, point)[:3].T @ f_ext
-    B = crba(params, q)
+        rhs = rhs + point_jacobian(kin.frames, link, point)[:3].T @ f_ext
+    B = crba(params, q, kin=kin)
     if implicit_damping is not None:
         B = B + jnp.diag(implicit_damping)
     return jnp.linalg.solve(B, rhs)

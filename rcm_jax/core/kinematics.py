@@ -4,9 +4,17 @@ Frame convention (standard DH, `A_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)`): fra
 to link i, joint i rotates about z_{i-1} through the origin o_{i-1}. Frames 5, 6 and 7 share the
 wrist point P6 as origin; the tool tip P7 lies `flange_length + tool_length` along z7.
 All functions are for one arm; batch with `jax.vmap`.
+
+One pass per configuration: `kinematics(params, q)` computes the frames and everything the
+dynamics, Jacobians, observer and RCM law read from them (joint axes and origins, link centres of
+mass and inertias in the base frame, P6 and P7) as one typed result, `Kinematics`, as MJX's
+`kinematics(m, d)` fills `Data` before `crb` and `rne` read it. Every kernel that needs them takes
+it as `kin=` and computes it itself only when it is not given.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -52,10 +60,58 @@ def forward_kinematics(params: ArmParams, q, world: bool = False) -> jax.Array:
         return jnp.stack(frames)
 
 
+class Kinematics(NamedTuple):
+    """One forward-kinematics pass of the arm at q, base frame (see `kinematics`)."""
+
+    frames: jax.Array  # (8, 4, 4) T_base_i for i = 0..7 (index 0: the base frame itself)
+    axes: jax.Array  # (7, 3) joint axes z_{i-1}: joint i rotates about axes[i]
+    joint_origins: jax.Array  # (7, 3) m, o_{i-1}: a point on the axis of joint i
+    link_origins: jax.Array  # (7, 3) m, o_i: origin of DH frame i
+    coms: jax.Array  # (7, 3) m, centres of mass of the links
+    inertias: jax.Array  # (7, 3, 3) kg*m^2, link inertias about their COM, base axes
+    p6: jax.Array  # (3,) m, wrist point P6 (origin of frames 5, 6, 7)
+    p7: jax.Array  # (3,) m, tool tip P7
+
+
+def kinematics(params: ArmParams, q) -> Kinematics:
+    """The one kinematics pass of the arm at q (7,) rad: frames, joint axes and origins, link
+    COMs and inertias (of `params`) in the base frame, P6 and P7. Pass the result as `kin=` to
+    the kernels that read it (`rnea`, `crba`, `forward_dynamics`, `rcm_control`, ...)."""
+    with jax.named_scope("kinematics"):
+        frames = forward_kinematics(params, q)
+        R = frames[1:, :3, :3]  # (7, 3, 3) rotation base <- frame i
+        o = frames[1:, :3, 3]
+        p6, p7 = tool_points(params, frames)
+        return Kinematics(
+            frames=frames,
+            axes=frames[:7, :3, 2],
+            joint_origins=frames[:7, :3, 3],
+            link_origins=o,
+            coms=o + jnp.einsum("ijk,ik->ij", R, params.com),
+            inertias=jnp.einsum("iab,ibc,idc->iad", R, params.inertia, R),
+            p6=p6,
+            p7=p7,
+        )
+
+
+def kinematics_of(params: ArmParams, q, kin: Kinematics | None) -> Kinematics:
+    """`kin` if the caller has it, else `kinematics(params, q)` (the kernels' `kin=` argument)."""
+    return kinematics(params, q) if kin is None else kin
+
+
 def world_to_base(params: ArmParams, p_world) -> jax.Array:
     """A point (3,) m from the world frame to the base frame: `R^T (p_world - t)` (eq. 5.8)."""
     T = params.T_world_base
     return T[:3, :3].T @ (jnp.asarray(p_world) - T[:3, 3])
+
+
+def azimuth_world_to_base(params: ArmParams, psi_world) -> jax.Array:
+    """An azimuth () rad about the world z axis as the azimuth about the base z axis: the
+    horizontal direction (cos psi, sin psi, 0) rotated into the base frame (eq. 5.8)."""
+    psi_world = jnp.asarray(psi_world)
+    d = jnp.stack([jnp.cos(psi_world), jnp.sin(psi_world), jnp.zeros_like(psi_world)])
+    d = params.T_world_base[:3, :3].T @ d
+    return jnp.arctan2(d[1], d[0])
 
 
 def base_to_world(params: ArmParams, p_base) -> jax.Array:
@@ -93,7 +149,12 @@ def point_jacobian(frames: jax.Array, link: int, point) -> jax.Array:
 
 
 def geometric_jacobian(
-    params: ArmParams, q, link: int = 7, point_local=None, world: bool = False
+    params: ArmParams,
+    q,
+    link: int = 7,
+    point_local=None,
+    world: bool = False,
+    kin: Kinematics | None = None,
 ) -> jax.Array:
     """(6, 7) geometric Jacobian [linear; angular] of a frame or a point of a link.
 
@@ -102,8 +163,11 @@ def geometric_jacobian(
         link: 1..7, the link the point is fixed to.
         point_local: (3,) m, the point in DH frame `link`; None for the frame origin.
         world: express in the world frame instead of the base frame.
+        kin: the base-frame kinematics pass at q, if the caller has it (not with `world`).
     """
-    frames = forward_kinematics(params, q, world)
+    if kin is not None and world:
+        raise ValueError("geometric_jacobian: kin is a base-frame pass; pass world=False")
+    frames = kin.frames if kin is not None else forward_kinematics(params, q, world)
     T = frames[link]
     if point_local is None:
         point = T[:3, 3]
@@ -113,13 +177,35 @@ def geometric_jacobian(
     return point_jacobian(frames, link, point)
 
 
-def p6_p7_jacobians(params: ArmParams, q, world: bool = False):
+class ToolJacobians(NamedTuple):
+    """P6, P7 and their linear Jacobians (base frame), as the RCM law and the force estimate read
+    them."""
+
+    p6: jax.Array  # (3,) m
+    p7: jax.Array  # (3,) m
+    J6: jax.Array  # (3, 7) linear Jacobian of P6; last column zero (eq. 3.15)
+    J7: jax.Array  # (3, 7) linear Jacobian of P7
+
+
+def tool_jacobians(kin: Kinematics) -> ToolJacobians:
+    """P6, P7 and their linear Jacobians from one kinematics pass."""
+    J6 = point_jacobian(kin.frames, 6, kin.p6)[:3]
+    J7 = point_jacobian(kin.frames, 7, kin.p7)[:3]
+    return ToolJacobians(kin.p6, kin.p7, J6, J7)
+
+
+def p6_p7_jacobians(params: ArmParams, q, world: bool = False, kin: Kinematics | None = None):
     """Positions and linear Jacobians of P6 and P7.
 
     Returns (p6 (3,) m, p7 (3,) m, J6 (3, 7), J7 (3, 7)); J6's last column is zero (eq. 3.15).
+    `kin`: the base-frame kinematics pass at q, if the caller has it (not with `world`).
     """
-    frames = forward_kinematics(params, q, world)
-    p6, p7 = tool_points(params, frames)
-    J6 = point_jacobian(frames, 6, p6)[:3]
-    J7 = point_jacobian(frames, 7, p7)[:3]
-    return p6, p7, J6, J7
+    if world:
+        if kin is not None:
+            raise ValueError("p6_p7_jacobians: kin is a base-frame pass; pass world=False")
+        frames = forward_kinematics(params, q, world)
+        p6, p7 = tool_points(params, frames)
+        J6 = point_jacobian(frames, 6, p6)[:3]
+        J7 = point_jacobian(frames, 7, p7)[:3]
+        return p6, p7, J6, J7
+    return tuple(tool_jacobians(kinematics_of(params, q, kin)))

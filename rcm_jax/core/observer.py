@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rcm_jax.core.dynamics import crba, mass_matrix_dot_qd, rnea
+from rcm_jax.core.dynamics import MassMatrixPass, crba, mass_matrix_and_derivative, rnea
 from rcm_jax.core.params import ArmParams
 
 
@@ -42,22 +42,36 @@ def observer_init(params: ArmParams, q0, qd0) -> ObserverState:
 
 
 def observer_update(
-    params: ArmParams, K0, state: ObserverState, q, qd, tau, dt, B=None, n=None
+    params: ArmParams,
+    K0,
+    state: ObserverState,
+    q,
+    qd,
+    tau,
+    dt,
+    B=None,
+    n=None,
+    mass: MassMatrixPass | None = None,
 ) -> ObserverState:
     """One sample of the observer.
 
     Args:
         K0: (7,) 1/s observer gains; q: (7,) rad, qd: (7,) rad/s measured; tau: (7,) N*m the
-        commanded joint torque of this sample; dt: () s; B: (7, 7) B(q) and n: (7,) N*m
-        `rnea(q, qd, 0)` (Coriolis, gravity, friction) if the caller already has them.
+        commanded joint torque of this sample; dt: () s.
+        B: (7, 7) kg*m^2 B(q) if the caller has it (without `mass`).
+        n: (7,) N*m `rnea(q, qd, 0)` (Coriolis, gravity, friction) if the caller has it.
+        mass: `mass_matrix_and_derivative(params, q, qd)` (the kinematics pass, B and Bdot at
+        this sample) if the caller has it; a closed loop computes it once for its joint
+        controller and the observer.
     Returns:
         the new state; its `r` is the residual of this sample, `K0 (B qd - p_hat)`.
     """
     with jax.named_scope("momentum_observer"):
-        B = crba(params, q) if B is None else B
+        mass = mass_matrix_and_derivative(params, q, qd) if mass is None else mass
+        B = mass.B if B is None else B
         r = K0 * (B @ qd - state.p_hat)
-        n = rnea(params, q, qd, jnp.zeros_like(q)) if n is None else n
-        beta_q = n - mass_matrix_dot_qd(params, q, qd)  # eq. 4.10: beta = n - Bdot qd
+        n = rnea(params, q, qd, jnp.zeros_like(q), kin=mass.kin) if n is None else n
+        beta_q = n - mass.Bdot @ qd  # eq. 4.10: beta = n - Bdot qd
         p_hat = state.p_hat + dt * (tau - beta_q + r)
         return ObserverState(p_hat, r)
 

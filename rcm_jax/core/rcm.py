@@ -9,12 +9,12 @@ structural choices are a static, hashable `ControlOptions`.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from rcm_jax.core.kinematics import p6_p7_jacobians
+from rcm_jax.core.kinematics import Kinematics, kinematics_of, p6_p7_jacobians, tool_jacobians
 from rcm_jax.core.params import ArmParams, check_shape
 
 
@@ -137,6 +137,27 @@ class RCMTarget:
     psi_d: jax.Array
 
 
+def scheduled_value(times, values, t) -> jax.Array:
+    """A piecewise-constant schedule at time t: `values[k]` for `times[k] <= t < times[k+1]`
+    (times (K,) s ascending, times[0] = 0; values (K,)); the last value holds after the end."""
+    k = jnp.searchsorted(times, t, side="right") - 1
+    return values[jnp.clip(k, 0, values.shape[0] - 1)]
+
+
+class RCMInfo(NamedTuple):
+    """What the control law saw, base frame (the second result of `rcm_control`)."""
+
+    e_rcm: jax.Array  # (3,) m, P_trocar - P_rcm
+    e_t: jax.Array  # (3,) m, t_d - P6
+    p_rcm: jax.Array  # (3,) m, the RCM point
+    p6: jax.Array  # (3,) m, the wrist point
+    gamma: jax.Array  # () rad, penetration angle (eq. 3.13)
+
+    def __getitem__(self, key):
+        # the law returned a dict before 0.2: info["e_rcm"] keeps working
+        return getattr(self, key) if isinstance(key, str) else tuple.__getitem__(self, key)
+
+
 def pinv_dls(J, damping, weights=None) -> jax.Array:
     """Damped least-squares inverse `W J^T (J W J^T + mu^2 I)^-1`: (n, m) for J (m, n).
 
@@ -195,7 +216,8 @@ def rcm_control(
     lam,
     target: RCMTarget,
     options: ControlOptions = ControlOptions(),
-):
+    kin: Kinematics | None = None,
+) -> tuple[jax.Array, RCMInfo]:
     """The RCM velocity control law, eq. 3.8 or the extended eq. 3.10.
 
     `[qdot; lamdot] = J^+ K e + (I - J^+ J) w`, with the convergent error sign
@@ -206,14 +228,15 @@ def rcm_control(
 
     Args:
         q: (7,) rad; lam: () fraction of the tool above the trocar.
+        kin: the kinematics pass at q, if the caller has it.
     Returns:
-        (xdot (8,) [rad/s x7, 1/s], info dict with `e_rcm` (3,) m, `e_t` (3,) m, `p_rcm` (3,) m,
+        (xdot (8,) [rad/s x7, 1/s], `RCMInfo` with `e_rcm` (3,) m, `e_t` (3,) m, `p_rcm` (3,) m,
         `p6` (3,) m, `gamma` () rad).
     """
     q = check_shape("q", q, (7,))
     lam = check_shape("lam", lam, ())
     with jax.named_scope("rcm_control"):
-        p6, p7, J6, J7 = p6_p7_jacobians(params, q)
+        p6, p7, J6, J7 = tool_jacobians(kinematics_of(params, q, kin))
         p_rcm = rcm_point(p6, p7, lam)
         J_rcm = rcm_jacobian(p6, p7, J6, J7, lam)
         e_rcm = target.p_trocar - p_rcm
@@ -244,5 +267,5 @@ def rcm_control(
         )
         xdot = Jp @ Ke + w - Jp @ (J @ w)  # (I - J^+ J) w without forming the 8x8 projector
         xdot = jnp.clip(xdot, -gains.clamp, gains.clamp)
-        info = dict(e_rcm=e_rcm, e_t=e_t, p_rcm=p_rcm, p6=p6, gamma=penetration_angle(p6, p_rcm))
+        info = RCMInfo(e_rcm, e_t, p_rcm, p6, penetration_angle(p6, p_rcm))
         return xdot, info

@@ -1,1 +1,13 @@
-"""TODO"""
+"""The closed loop, the middle layer: scenario, step, physics backends, rollouts, metrics.
+
+`scenario` (the Scenario pytree and its one schema; reads scenario TOML), `step` (loop state and
+one control step), `physics` (the `model` and `mjx` backends), `sim` (rollouts: one `lax.scan`,
+jit-compiled and batched), `kinematic_sim` (the kinematic RCM loop of thesis section 5.2),
+`metrics`, `mjcf` (the MJCF text and its loader) and `progress` (the pluggable sink that
+rollouts report to; the application layer brings the sink).
+
+May import: the standard library, NumPy, JAX, MuJoCo/MJX, `rcm_jax.core` and the loop's own
+modules; never `rcm_jax.apps` or `rcm_jax` itself (tests/test_layers.py checks it). It reads
+files (scenario TOML, the committed MJCF) but never writes one and never sets process state.
+The closed-loop API is exported by `rcm_jax` (`Scenario`, `simulate`, `batch_metrics`, ...).
+"""

@@ -14,8 +14,16 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from rcm_jax.core.integrate import kahan_add, rk4_increment
 from rcm_jax.core.params import ArmParams
-from rcm_jax.core.rcm import ControlOptions, RCMGains, RCMTarget, joint_range_cost, rcm_control
+from rcm_jax.core.rcm import (
+    ControlOptions,
+    RCMGains,
+    RCMTarget,
+    joint_range_cost,
+    rcm_control,
+    scheduled_value,
+)
 
 
 @jax.tree_util.register_dataclass
@@ -31,8 +39,9 @@ class LambdaSchedule:
     psi_d: jax.Array  # () rad
 
     def target(self, t) -> RCMTarget:
-        k = jnp.clip(jnp.searchsorted(self.times, t, side="right") - 1, 0, self.values.shape[0] - 1)
-        return RCMTarget(self.p_trocar, self.values[k], self.gamma_d, self.psi_d)
+        return RCMTarget(
+            self.p_trocar, scheduled_value(self.times, self.values, t), self.gamma_d, self.psi_d
+        )
 
 
 class KinematicLog(NamedTuple):
@@ -47,27 +56,6 @@ class KinematicLog(NamedTuple):
     e_t: jax.Array  # (S,) m, |t_d - P6|
     gamma: jax.Array  # (S,) rad
     h_range: jax.Array  # (S,) joint-range cost of eq. 3.19
-
-
-def kahan_add(x, c, dx):
-    """Compensated sum `x + dx` with running compensation c: returns (x_new, c_new).
-
-    In float32 a joint near 2 rad has a spacing of 2.4e-7 rad, so the small increments of a
-    converging law (gain 0.5 /s, dt 1 ms) are rounded away and the RCM error stalls near 1e-4 m;
-    carrying the lost low-order part keeps the integration exact to float32 round-off.
-    """
-    y = dx - c
-    t = x + y
-    return t, (t - x) - y
-
-
-def rk4_increment(f, x, t, dt):
-    """The increment of one classical Runge-Kutta step of `xdot = f(x, t)` (add it to x)."""
-    k1 = f(x, t)
-    k2 = f(x + 0.5 * dt * k1, t + 0.5 * dt)
-    k3 = f(x + 0.5 * dt * k2, t + 0.5 * dt)
-    k4 = f(x + dt * k3, t + dt)
-    return dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
 def simulate_kinematic(
@@ -115,10 +103,10 @@ def simulate_kinematic(
             q=x[:7],
             lam=x[7],
             lambda_d=target.lambda_d,
-            p_rcm=info["p_rcm"],
-            e_rcm=jnp.linalg.norm(info["e_rcm"]),
-            e_t=jnp.linalg.norm(info["e_t"]),
-            gamma=info["gamma"],
+            p_rcm=info.p_rcm,
+            e_rcm=jnp.linalg.norm(info.e_rcm),
+            e_t=jnp.linalg.norm(info.e_t),
+            gamma=info.gamma,
             h_range=joint_range_cost(x[:7], params.q_min, params.q_max),
         )
         return carry, row
@@ -160,19 +148,13 @@ def thesis_kinematic_scenario(
     The approach keeps lambda_d = lambda0 for `approach_s`, then each entry of
     `lambda_schedule` holds for `phase_s` (0.5 -> 1 -> 0.8 -> 0.5 for the thesis).
     """
-    from rcm_jax.core.kinematics import world_to_base
+    from rcm_jax.core.kinematics import azimuth_world_to_base, world_to_base
     from rcm_jax.core.rcm import thesis_gains
 
     dtype = params.mass.dtype
     values = [table["lambda0"], *table["lambda_schedule"]]
     times = [0.0] + [approach_s + k * phase_s for k in range(len(table["lambda_schedule"]))]
     total = approach_s + phase_s * len(table["lambda_schedule"])
-    R = params.T_world_base[:3, :3]
-    # azimuth in the base frame: rotate the world direction by R^T (a rotation about z here)
-    d_world = jnp.array(
-        [jnp.cos(jnp.deg2rad(psi_world_deg)), jnp.sin(jnp.deg2rad(psi_world_deg)), 0.0]
-    )
-    d_base = R.T @ d_world.astype(dtype)
     p_trocar_world = jnp.asarray(table["trocar_world"], dtype)
     g = thesis_gains(dtype, K_range=K_range)
     g = dataclasses.replace(
@@ -187,7 +169,7 @@ def thesis_kinematic_scenario(
         values=jnp.asarray(values, dtype),
         p_trocar=world_to_base(params, p_trocar_world),
         gamma_d=jnp.asarray(jnp.deg2rad(gamma_deg), dtype),
-        psi_d=jnp.arctan2(d_base[1], d_base[0]),
+        psi_d=azimuth_world_to_base(params, jnp.asarray(jnp.deg2rad(psi_world_deg), dtype)),
     )
     n_steps = int(round(total / dt))
     return KinematicScenario(

@@ -1,4 +1,4 @@
-"""The MJCF model of the arm, tool and trocar marker: writer and loader (an I/O boundary).
+"""The MJCF model of the arm, tool and trocar marker: its text and its loader (an I/O boundary).
 
 Bodies sit at the DH frames (body `link{i}` = DH frame i), so MuJoCo's body poses equal
 `forward_kinematics`. Joint i rotates link i about z_{i-1} through o_{i-1}, which in link i's own
@@ -6,7 +6,8 @@ coordinates is at `-R_F^T p_F` along `R_F^T e_z`, with `F = Tz(d_i) Tx(a_i) Rx(a
 part of the DH transform. Inertias come from `physically_consistent(params)`, since MuJoCo rejects
 the table's. Visual geoms carry no mass (each body has an explicit `<inertial>`) and never collide.
 
-`mjcf/lwr4plus.xml` is written by `rcm-jax mjcf` (see README). The constraint-free variant
+`mjcf/lwr4plus.xml` is `consistent_mjcf_xml()`, written by `rcm-jax mjcf` (see README); this
+module only reads files (the committed model). The constraint-free variant
 needed for gradients through MJX is `load_model(constraint_free=True)`: joint limits off and the
 constraint solver disabled, everything else identical.
 """
@@ -140,10 +141,11 @@ def mjcf_xml(
     return "\n".join(lines)
 
 
-def write_mjcf(path: str | Path = DEFAULT_PATH, params: ArmParams | None = None, **kwargs):
-    """Fit the consistent parameters (x64) from `params` (default `lwr4plus()`) and write the MJCF.
+def consistent_mjcf_xml(params: ArmParams | None = None, **kwargs):
+    """Fit the physically consistent parameters (in x64) of `params` (default: the table,
+    `load_params()`) and return their MJCF text; `kwargs` go to `mjcf_xml`.
 
-    Returns (path, ConsistencyReport).
+    Returns (text, ConsistencyReport). Reads the parameter table, writes nothing (about 10 s).
     """
     import jax
 
@@ -154,13 +156,7 @@ def write_mjcf(path: str | Path = DEFAULT_PATH, params: ArmParams | None = None,
         base = load_params() if params is None else params
         base = jax.tree_util.tree_map(lambda x: jax.numpy.asarray(x, "float64"), base)
         consistent, report = physically_consistent(base, return_report=True)
-        text = mjcf_xml(consistent, **kwargs)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path, report
+        return mjcf_xml(consistent, **kwargs), report
 
 
 def model_path() -> Path | None:
@@ -179,11 +175,7 @@ def load_model(path: str | Path | None = None, constraint_free: bool = False):
 
     path = path or model_path()
     if path is None:  # installed without the source tree: regenerate in memory (about 10 s)
-        import tempfile
-
-        with tempfile.TemporaryDirectory() as tmp:
-            path, _ = write_mjcf(Path(tmp) / "lwr4plus.xml")
-            model = mujoco.MjModel.from_xml_path(str(path))
+        model = mujoco.MjModel.from_xml_string(consistent_mjcf_xml()[0])
     else:
         model = mujoco.MjModel.from_xml_path(str(path))
     if constraint_free:

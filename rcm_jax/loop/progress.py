@@ -1,39 +1,14 @@
-"""A pluggable text progress bar, fed from inside compiled rollouts by `jax.debug.callback`.
+"""The pluggable sink of rollout progress, fed from inside compiled rollouts.
 
-The numerics never depend on it: `set_reporter(None)` silences it, `set_reporter(fn)` plugs in
-another sink, `fn(done_fraction)`.
+The numerics never depend on it: rollouts call `report(i, n)` (through `jax.debug.callback`),
+which forwards the done fraction to the sink installed with `set_reporter(fn)`, `fn(fraction)`;
+`set_reporter(None)` (the default) silences it. The application layer brings the sinks (a text
+bar: `rcm_jax.apps.progress.TextBar`).
 """
 
 from __future__ import annotations
 
-import sys
-import time
-
 import numpy as np
-
-
-class TextBar:
-    """`label [######......]  45%  ETA 12 s` on stderr, redrawn in place."""
-
-    def __init__(self, label: str = "", width: int = 30, stream=None):
-        self.label, self.width = label, width
-        self.stream = stream or sys.stderr
-        self.first = None  # (time, fraction) of the first update: compile time stays out of ETA
-
-    def __call__(self, fraction: float):
-        fraction = float(min(max(fraction, 0.0), 1.0))
-        now = time.perf_counter()
-        if self.first is None:
-            self.first = (now, fraction)
-        t0, f0 = self.first
-        rate = (fraction - f0) / (now - t0) if now > t0 else 0.0
-        eta = (1 - fraction) / rate if rate > 0 else float("nan")
-        n = int(round(self.width * fraction))
-        bar = "#" * n + "." * (self.width - n)
-        end = "\n" if fraction >= 1.0 else ""
-        self.stream.write(f"\r{self.label} [{bar}] {100 * fraction:5.1f}%  ETA {eta:5.0f} s{end}")
-        self.stream.flush()
-
 
 _reporter = None
 
@@ -44,7 +19,9 @@ def set_reporter(fn) -> None:
     _reporter = fn
 
 
-def _report(i, n):
+def report(i, n) -> None:
+    """Send sample `i` of `n` (0-based; under `vmap`, arrays of them) to the sink, if any.
+
+    Under vmap the callback sees the batch of indices: the slowest member is reported."""
     if _reporter is not None:
-        # under vmap the callback sees the batch of indices; report the slowest member
         _reporter((float(np.min(np.asarray(i))) + 1.0) / float(np.max(np.asarray(n))))

@@ -1,17 +1,20 @@
-"""Figures (matplotlib, Agg backend). Plot functions take NumPy arrays and a path; no numerics."""
+"""Figures of `rcm-jax demo` (matplotlib) and the helpers every plot module shares.
+
+Plot functions take NumPy arrays and a path, write the figure there and close it; no numerics.
+They leave matplotlib's backend as it is (the CLI selects the headless one,
+`rcm_jax.apps.runtime.use_headless_matplotlib`).
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 
 def save_figure(fig, path: Path) -> Path:
+    """Lay out `fig`, write it to `path` (120 dpi; creates the folder), close it; returns path."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -20,6 +23,7 @@ def save_figure(fig, path: Path) -> Path:
 
 
 def mark_switches(ax, switch_times):
+    """Dotted vertical lines at `switch_times` (s): the lambda schedule's switches."""
     for ts in switch_times:
         ax.axvline(ts, color="0.6", lw=0.8, ls=":")
 

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from rcm_jax.apps.plots.common import plt, save_figure
-from rcm_jax.apps.sweep.run import read_table, store_sweep
+from rcm_jax.apps.sweep import read_table, store_sweep
+from rcm_jax.loop import schema
 
 
 def first_order_error(freq_hz, K0):
@@ -36,18 +37,6 @@ def _column(header, rows, name, numeric=True):
     if not numeric:
         return [r[j] for r in rows]
     return np.array([float(r[j].split(";")[0]) for r in rows])
-
-
-def _label(field: str) -> str:
-    units = {
-        "observer.K_0": "K_0 [1/s]",
-        "force.frequency": "force frequency [Hz]",
-        "force.amplitude": "force amplitude [N]",
-        "sensing.noise_std": "encoder noise std [rad]",
-        "reaction.K_react": "K_react [m/(N s)]",
-        "reaction.threshold": "reaction threshold [N]",
-    }
-    return units.get(field, field)
 
 
 def _mean_by(keys, values, diverged):
@@ -99,8 +88,8 @@ def heatmap(path, header, rows, spec, sweep):
         ax.set_xscale("log")
     if log_y:
         ax.set_yscale("log")
-    ax.set_xlabel(_label(spec["x"]))
-    ax.set_ylabel(_label(spec["y"]))
+    ax.set_xlabel(schema.label(spec["x"]))
+    ax.set_ylabel(schema.label(spec["y"]))
     ax.set_title(spec.get("title", f"{sweep.name}: {spec['metric']}"), fontsize=10)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7, loc="upper left", framealpha=0.6)
@@ -121,7 +110,7 @@ def line(path, header, rows, spec, sweep):
         means = _mean_by(keys, z[sel], div[sel])
         lo = [np.nanmin(np.where(div[sel] | (x[sel] != v), np.nan, z[sel])) for v in xs]
         hi = [np.nanmax(np.where(div[sel] | (x[sel] != v), np.nan, z[sel])) for v in xs]
-        label = f"{_label(spec['group'])} = {g:.3g}" if "group" in spec else None
+        label = f"{schema.label(spec['group'])} = {g:.3g}" if "group" in spec else None
         (ln,) = ax.plot(xs, [means[v] for v in xs], "o-", ms=3, label=label)
         if np.any(np.asarray(hi) > np.asarray(lo)):
             ax.fill_between(xs, lo, hi, color=ln.get_color(), alpha=0.15)
@@ -132,7 +121,7 @@ def line(path, header, rows, spec, sweep):
         ax.set_xscale("log")
     if spec.get("log_y", False):
         ax.set_yscale("log")
-    ax.set_xlabel(_label(spec["x"]))
+    ax.set_xlabel(schema.label(spec["x"]))
     ax.set_ylabel(spec["metric"])
     ax.set_title(spec.get("title", f"{sweep.name}: {spec['metric']}"), fontsize=10)
     if "group" in spec:

@@ -7,9 +7,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import numpy as np
 
-from rcm_jax.apps.plots.common import mark_switches, plt, save_figure
+from rcm_jax.apps.plots.common import mark_switches, save_figure
 
 
 def insertion(path, tr, switch_times):

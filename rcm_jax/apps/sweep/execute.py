@@ -1,0 +1,153 @@
+"""Sweep execution: the compiled chunk program, its batch sharded over the local devices.
+
+A chunk is one compiled call: the members' rollouts (vmapped `sim.run`) plus their metrics,
+returning the metrics and the kept traces. Its batch axis is sharded over all local devices
+(`jax.sharding.NamedSharding`, a 1-D mesh "batch"); every chunk is padded to one batch size, so
+all chunks of a sweep reuse one compiled program. `default_chunk` sizes chunks from a memory
+budget and the trajectory's shapes (`jax.eval_shape` of the base scenario's rollout).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, NamedTuple
+
+import jax
+import numpy as np
+
+from rcm_jax.apps.sweep.spec import Sweep
+from rcm_jax.core.params import ArmParams, lwr4plus
+from rcm_jax.loop import metrics, sim
+from rcm_jax.loop.scenario import Scenario, scenario_from_config
+
+
+def chunk_program(nominal, consistent, mjx_base, batch, trace_idx, traces, q_min, q_max):
+    """(Metrics of each member, {trace: (B, T, ...) kept samples}) of a batch of scenarios.
+
+    nominal: the controller's ArmParams; consistent, mjx_base: see `sim.SimInputs`; batch: a
+    Scenario with a leading batch axis B; trace_idx: (T,) int, logged samples kept as traces;
+    traces: names of Trajectory fields (static); q_min, q_max: (7,) rad joint limits."""
+    traj = jax.vmap(sim.run, in_axes=(None, 0, None))(
+        sim.SimInputs(nominal, consistent, mjx_base), batch, True
+    )
+    m = metrics.batch_metrics(traj, batch, q_min, q_max)
+    kept = {name: getattr(traj, name)[:, trace_idx] for name in traces}
+    return m, kept
+
+
+chunk_jit = jax.jit(chunk_program, static_argnames=("traces",))
+
+
+def trace_indices(sweep: Sweep) -> np.ndarray:
+    """(T,) int: the logged samples kept as traces, `sweep.trace_points` spread evenly."""
+    tim = sweep.base["timing"]
+    n_samples = round(tim["duration"] / tim["dt"]) // tim["log_every"]
+    return np.unique(
+        np.linspace(0, n_samples - 1, min(sweep.trace_points, n_samples)).round().astype(int)
+    )
+
+
+def stack_members(scenarios: list[Scenario]) -> Scenario:
+    """One host (NumPy) batch of scenarios: each leaf stacked along a new leading axis."""
+    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *scenarios)
+
+
+def mesh_sharding(n_devices: int):
+    """A NamedSharding of a leading batch axis over the first `n_devices` devices."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(jax.devices()[:n_devices]), ("batch",))
+    return NamedSharding(mesh, PartitionSpec("batch"))
+
+
+def shard(batch, sharding):
+    """Place a host batch along the device mesh's batch axis. Built shard by shard from the
+    host copy, which every process holds (members are deterministic), so the same code serves
+    one process and a multi-host run."""
+    return jax.tree_util.tree_map(
+        lambda x: jax.make_array_from_callback(x.shape, sharding, lambda i, x=x: x[i]), batch
+    )
+
+
+def gather(tree):
+    """Every leaf as one NumPy array on the host (all processes' shards in a multi-host run)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return jax.tree_util.tree_map(
+            np.asarray, multihost_utils.process_allgather(tree, tiled=True)
+        )
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+class ChunkInputs(NamedTuple):
+    """What every chunk of one sweep shares."""
+
+    nominal: ArmParams  # the controller's model
+    consistent: dict  # the MJCF's consistent inertials (`sim.consistent_inertials`)
+    mjx_base: Any  # the MJX model, or None for the model backend
+    trace_idx: np.ndarray  # (T,) int, logged samples kept as traces
+    traces: tuple[str, ...]  # Trajectory fields kept
+    batch: int  # members per compiled call: the chunk size rounded up to the devices
+    sharding: Any  # NamedSharding of the batch axis, or None on one device
+
+
+def chunk_inputs(sweep: Sweep, size: int, n_devices: int) -> ChunkInputs:
+    """The shared inputs of chunks of `size` members over `n_devices` devices."""
+    nominal = lwr4plus()
+    mjx_base = sim.base_mjx_model() if sweep.base["sim"]["backend"] == "mjx" else None
+    return ChunkInputs(
+        nominal=nominal,
+        consistent=sim.consistent_inertials(str(nominal.mass.dtype)),
+        mjx_base=mjx_base,
+        trace_idx=trace_indices(sweep),
+        traces=sweep.traces,
+        batch=int(math.ceil(size / n_devices) * n_devices),
+        sharding=mesh_sharding(n_devices) if n_devices > 1 else None,
+    )
+
+
+def run_chunk(inputs: ChunkInputs, members: list[Scenario]):
+    """(Metrics with NumPy leaves (M, ...), {trace: (M, T, ...)}) of the M `members`: padded to
+    `inputs.batch` with copies of the last one, run as one compiled call, the padding dropped."""
+    k = len(members)
+    batch = stack_members(members + [members[-1]] * (inputs.batch - k))
+    if inputs.sharding is not None:
+        batch = shard(batch, inputs.sharding)
+    nominal = inputs.nominal
+    m, kept = chunk_jit(
+        nominal,
+        inputs.consistent,
+        inputs.mjx_base,
+        batch,
+        inputs.trace_idx,
+        inputs.traces,
+        nominal.q_min,
+        nominal.q_max,
+    )
+    m, kept = gather((m, kept))
+    m = jax.tree_util.tree_map(lambda x: x[:k], m)
+    return m, {name: v[:k] for name, v in kept.items()}
+
+
+def per_member_bytes(base: dict) -> float:
+    """Device bytes one member of the base scenario `base` (a validated config) needs: its
+    Trajectory (shapes from `jax.eval_shape` of the rollout: traced, not run; 4 bytes an
+    element, as float32, the bool flags counted as words too) three times over: the
+    trajectory, its metrics pass and the transfer buffers."""
+    sc = scenario_from_config(base)
+    shapes = jax.eval_shape(functools.partial(sim.run, progress=False), sim.inputs_for(sc), sc)
+    words = sum(math.prod(leaf.shape) for leaf in jax.tree_util.tree_leaves(shapes))
+    return 4.0 * words * 3
+
+
+def default_chunk(sweep: Sweep, n_devices: int) -> int:
+    """Members per chunk: sweep.chunk when given, else what fits sweep.memory_mb (a multiple
+    of the device count). Chunks are padded to a multiple of the device count when run, so an
+    explicit chunk size (and the store) does not depend on the devices."""
+    if sweep.chunk:
+        return min(sweep.chunk, sweep.n_members)
+    c = int(sweep.memory_mb * 1e6 / per_member_bytes(sweep.base))
+    c = max(n_devices, min(c, 4096 * n_devices)) // n_devices * n_devices
+    return min(c, sweep.n_members)

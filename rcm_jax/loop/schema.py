@@ -1,0 +1,419 @@
+"""The scenario schema: every key of a scenario file declared once, as one `Field`.
+
+A scenario file (TOML) has sections of keys (`[observer] K_0 = [...]`). Each key is a `Field`:
+its place (section, key), kind and shape, unit, check, default (the thesis's own run,
+`[thesis_scenario]` of the packaged `lwr4plus.toml`), whether it is static (it fixes the compiled
+program: sizes, modes, timing) or a traced leaf, and the `Scenario` attribute(s) it lands at
+(`control.K_rcm -> gains.K_rcm`, `timing.substeps -> n_substeps`, `task.trocar_world ->
+trocar_world` and `contact.p_inc0`; the `force.*` keys together build one `ForceProfile`).
+`FIELDS` holds them in file order, as MJX declares each field of its `Model` once.
+
+Everything else is derived from `FIELDS` here, and nowhere retyped (the module is long because
+it is the declarations, one entry per key):
+- `SECTIONS` ({section: {key: Field}}) and `field("section.key")`, with an error naming the key;
+- `check_value` (one key's kind, shape and range) and `check_keys` (unknown sections and keys);
+- `defaults()`, the default document {section: {key: value}};
+- `STATIC_ATTRIBUTES` / `TRACED_ATTRIBUTES`: the `Scenario` attributes that are static pytree
+  metadata / traced leaves (`Scenario`'s pytree registration reads them), `static_defaults()`;
+- `PROGRAM_FIELDS`: the keys whose value changes the compiled program (a static field, or a list
+  of free length): one value per batch or sweep;
+- `Field.label` / `label(name)`: an axis label with the unit;
+- `scenario_values(cfg, dtype)`: `Scenario`'s keyword arguments from a validated document.
+Adding a scenario field is one `Field` below (plus the attribute in `Scenario` and its use in the
+step). Cross-field checks (schedule lengths, `K_0 dt`, reachability) live in `scenario.validate`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rcm_jax.core import profiles
+from rcm_jax.core.params import thesis_scenario_table
+from rcm_jax.core.rcm import ControlOptions, RCMGains
+
+KINDS = ("float", "int", "str", "bool")
+CHECKS = ("nonneg", "pos", "unit", "unitvec")  # or a tuple of allowed strings, or None
+CONVERSIONS = {"radians": math.radians}  # TOML value -> Scenario leaf (degrees in the file)
+
+
+@dataclasses.dataclass(frozen=True)
+class Field:
+    """One key of a scenario file.
+
+    section, key: its TOML place (`[section] key = ...`); `name` is "section.key".
+    kind: "float" | "int" | "str" | "bool". shape: () a scalar, (n,) a list of n numbers, None a
+        list of any length (its length is part of the compiled program).
+    default: the value when the file omits the key (lists are kept as tuples; `default_value`
+        hands out a fresh list).
+    unit: the unit of the value in the file, "-" for a pure number, "" for a str or bool.
+    title: a few words for an axis label (`label` adds the unit).
+    check: "nonneg" (>= 0), "pos" (> 0), "unit" (lambda in [0, 1]), "unitvec" (|v| = 1), a tuple of
+        the allowed strings, or None.
+    to: the `Scenario` attribute paths the value lands at ("gains.K_rcm"); an attribute that
+        `COMPOSITES` builds (force) receives the whole group of its keys.
+    static: static pytree metadata of `Scenario` (a Python value that fixes the program) rather
+        than a traced leaf.
+    convert: a `CONVERSIONS` entry applied before the value becomes a leaf ("radians").
+    dtype: the leaf's dtype where it is not the scenario's float dtype ("uint32" for the seed).
+    """
+
+    section: str
+    key: str
+    kind: str
+    shape: tuple[int, ...] | None
+    default: Any
+    unit: str
+    title: str
+    check: str | tuple[str, ...] | None = None
+    to: tuple[str, ...] | str = ()
+    static: bool = False
+    convert: str | None = None
+    dtype: str | None = None
+
+    def __post_init__(self):
+        # hashable and immutable: lists become tuples, a single target a 1-tuple
+        if isinstance(self.default, list):
+            object.__setattr__(self, "default", tuple(self.default))
+        if isinstance(self.to, str):
+            object.__setattr__(self, "to", (self.to,))
+        if self.kind not in KINDS:
+            raise TypeError(f"Field {self.name}: kind {self.kind!r} not in {KINDS}")
+        if not (self.check is None or isinstance(self.check, tuple) or self.check in CHECKS):
+            raise TypeError(f"Field {self.name}: check {self.check!r} not in {CHECKS}")
+        if self.convert is not None and self.convert not in CONVERSIONS:
+            raise TypeError(f"Field {self.name}: convert {self.convert!r} not in {CONVERSIONS}")
+        if not self.to:
+            raise TypeError(f"Field {self.name}: lands nowhere in Scenario (to = ())")
+
+    @property
+    def name(self) -> str:
+        return f"{self.section}.{self.key}"
+
+    @property
+    def label(self) -> str:
+        """An axis label with the unit: "force frequency [Hz]"."""
+        return f"{self.title} [{self.unit}]" if self.unit else self.title
+
+    @property
+    def default_value(self) -> Any:
+        """The default as a TOML value would arrive (a fresh list for a list field)."""
+        return list(self.default) if isinstance(self.default, tuple) else self.default
+
+    @property
+    def fixes_program(self) -> bool:
+        """True when two values of this key cannot share one compiled program: static metadata,
+        or a list whose length is free (it sets a leaf's shape)."""
+        return self.static or self.shape is None
+
+    def check_value(self, value: Any, where: str) -> Any:
+        """`value` if it fits this field, else ValueError naming `where` and the expectation."""
+        return check_value(where, value, self.kind, self.shape, self.check)
+
+    def leaf(self, value: Any, dtype) -> Any:
+        """The `Scenario` value of a checked TOML value: a Python value of the kind for a static
+        field, else an array of `self.dtype` or the scenario's float `dtype`."""
+        if self.static:
+            return {"float": float, "int": int}.get(self.kind, lambda v: v)(value)
+        if self.convert is not None:
+            value = CONVERSIONS[self.convert](value)
+        return jnp.asarray(value, self.dtype or dtype)
+
+
+_T = thesis_scenario_table()
+_FORCE_KINDS = (
+    "none",
+    "constant",
+    "square",
+    "sine",
+    "breathing",
+    "heartbeat",
+    "breathing_heartbeat",
+    "ramp",
+)
+
+# fmt: off
+FIELDS: tuple[Field, ...] = (
+    # task: where the trocar is, where the arm starts, the lambda_d schedule, the P6 target angles
+    Field("task", "trocar_world", "float", (3,), _T["trocar_world"], "m", "trocar (world)",
+          to=("trocar_world", "contact.p_inc0")),
+    Field("task", "q0", "float", (7,), _T["q0"], "rad", "initial joint angles", to="q0"),
+    Field("task", "lambda0", "float", (), _T["lambda0"], "-", "initial lambda", "unit",
+          to="lambda0"),
+    Field("task", "lambda_schedule", "float", None, [_T["lambda0"]], "-", "lambda_d schedule",
+          "unit", to="schedule_values"),
+    Field("task", "lambda_schedule_times", "float", None, [0.0], "s", "lambda_d schedule times",
+          "nonneg", to="schedule_times"),
+    Field("task", "gamma_deg", "float", (), 60.0, "deg", "penetration angle gamma_d",
+          to="gamma_d", convert="radians"),
+    Field("task", "psi_world_deg", "float", (), -135.0, "deg", "azimuth psi_d (world)",
+          to="psi_d_world", convert="radians"),
+    # control: the RCM law's gains (RCMGains) and structure (ControlOptions)
+    Field("control", "K_rcm", "float", (3,), _T["K_rcm"], "1/s", "K_rcm", "nonneg",
+          to="gains.K_rcm"),
+    Field("control", "K_t", "float", (3,), _T["K_t"], "1/s", "K_t", "nonneg", to="gains.K_t"),
+    Field("control", "K_lambda", "float", (), _T["K_lambda"], "1/s", "K_lambda", "nonneg",
+          to="gains.K_lambda"),
+    Field("control", "K_range", "float", (), 0.0, "1/s", "K_range", "nonneg",
+          to="gains.K_range"),
+    Field("control", "damping", "float", (), 1e-3, "m", "DLS damping mu", "nonneg",
+          to="gains.damping"),
+    Field("control", "clamp", "float", (), _T["command_clamp"], "rad/s", "command clamp", "pos",
+          to="gains.clamp"),
+    Field("control", "lambda_margin", "float", (), 0.1, "-", "lambda weight margin", "pos",
+          to="gains.lambda_margin"),
+    Field("control", "extended", "bool", (), True, "", "extended task (eq. 3.10)",
+          to="options.extended", static=True),
+    Field("control", "pinv", "str", (), "dls", "", "pseudo-inverse", ("dls", "svd"),
+          to="options.pinv", static=True),
+    Field("control", "weight_lambda", "bool", (), True, "", "weighted lambda",
+          to="options.weight_lambda", static=True),
+    # torque: the computed-torque joint controller
+    Field("torque", "K_P", "float", (7,), [2500.0] * 7, "1/s^2", "K_P", "nonneg", to="K_P"),
+    Field("torque", "K_D", "float", (7,), [100.0] * 7, "1/s", "K_D", "nonneg", to="K_D"),
+    # observer: the momentum observer's gains (eq. 4.10)
+    Field("observer", "K_0", "float", (7,), _T["K_0"], "1/s", "K_0", "pos", to="K_0"),
+    # timing: the program's step, length and logging stride; metrics start at settle_time
+    Field("timing", "dt", "float", (), 1e-3, "s", "time step", "pos", to="dt", static=True),
+    Field("timing", "substeps", "int", (), 1, "-", "physics substeps", "pos",
+          to="n_substeps", static=True),
+    Field("timing", "duration", "float", (), 10.0, "s", "duration", "pos", to="duration",
+          static=True),
+    Field("timing", "log_every", "int", (), 10, "steps", "log stride", "pos",
+          to="log_every", static=True),
+    Field("timing", "settle_time", "float", (), 2.0, "s", "settle time", "nonneg",
+          to="settle_time"),
+    # force: the external force at the RCM point; the keys together build one ForceProfile
+    Field("force", "kind", "str", (), "none", "", "force profile", _FORCE_KINDS, to="force"),
+    Field("force", "amplitude", "float", (), 2.0, "N", "force amplitude", "nonneg", to="force"),
+    Field("force", "frequency", "float", (), 0.25, "Hz", "force frequency", "nonneg",
+          to="force"),
+    Field("force", "amplitude2", "float", (), profiles.DEFAULT_AMPLITUDES["heartbeat_N"], "N",
+          "heartbeat amplitude", "nonneg", to="force"),
+    Field("force", "frequency2", "float", (), profiles.DEFAULT_AMPLITUDES["heartbeat_Hz"], "Hz",
+          "heartbeat frequency", "nonneg", to="force"),
+    Field("force", "ramp_duration", "float", (), 5.0, "s", "force ramp duration", "nonneg",
+          to="force"),
+    Field("force", "direction", "float", (3,), [1.0, 0.0, 0.0], "-", "force direction (world)",
+          "unitvec", to="force"),
+    Field("force", "t_on", "float", (), 1.0, "s", "force onset", "nonneg", to="force"),
+    # contact: the abdominal wall's spring-damper at the moving incision (TrocarContact)
+    Field("contact", "stiffness", "float", (), 0.0, "N/m", "wall stiffness", "nonneg",
+          to="contact.stiffness"),
+    Field("contact", "damping", "float", (), 0.0, "N s/m", "wall damping", "nonneg",
+          to="contact.damping"),
+    Field("contact", "motion_amp", "float", (3,), [0.0, 0.0, 0.0], "m",
+          "incision motion amplitude", to="contact.motion_amp"),
+    Field("contact", "motion_hz", "float", (), 0.25, "Hz", "incision motion frequency",
+          "nonneg", to="contact.motion_hz"),
+    # reaction: how the estimated force moves the trocar reference (section 5.1)
+    Field("reaction", "mode", "str", (), "off", "", "reaction",
+          ("off", "threshold", "admittance"), to="reaction", static=True),
+    Field("reaction", "K_react", "float", (), 0.0, "m/(N s)", "K_react", "nonneg",
+          to="K_react"),
+    Field("reaction", "threshold", "float", (), _T["reaction_threshold_N"], "N",
+          "reaction threshold", "nonneg", to="reaction_threshold"),
+    Field("reaction", "step", "float", (), _T["reaction_step_m"], "m", "reaction step",
+          "nonneg", to="reaction_step"),
+    Field("reaction", "period", "float", (), 0.05, "s", "reaction period", "pos",
+          to="reaction_period"),
+    # sensing: encoder noise and the velocity estimate
+    Field("sensing", "noise_std", "float", (), 0.0, "rad", "encoder noise std", "nonneg",
+          to="noise_std"),
+    Field("sensing", "velocity", "str", (), "true", "", "velocity estimate",
+          ("true", "difference"), to="velocity", static=True),
+    Field("sensing", "seed", "int", (), 0, "-", "noise seed", "nonneg", to="seed",
+          dtype="uint32"),
+    # mismatch: the simulated arm against the controller's model
+    Field("mismatch", "mass_scale", "float", (7,), [1.0] * 7, "-", "link mass scale", "pos",
+          to="mass_scale"),
+    Field("mismatch", "com_scale", "float", (7,), [1.0] * 7, "-", "link COM scale",
+          to="com_scale"),
+    Field("mismatch", "inertia_scale", "float", (7,), [1.0] * 7, "-", "link inertia scale",
+          "pos", to="inertia_scale"),
+    Field("mismatch", "joint_damping", "float", (7,), [0.0] * 7, "N m s/rad",
+          "unmodelled joint damping", "nonneg", to="joint_damping"),
+    Field("mismatch", "coulomb", "float", (7,), [0.0] * 7, "N m", "unmodelled Coulomb friction",
+          "nonneg", to="coulomb"),
+    # sim: the physics backend
+    Field("sim", "backend", "str", (), "model", "", "physics backend", ("model", "mjx"),
+          to="backend", static=True),
+)
+# fmt: on
+
+SECTIONS: dict[str, dict[str, Field]] = {}
+for _f in FIELDS:
+    SECTIONS.setdefault(_f.section, {})[_f.key] = _f
+del _f
+FIELD_NAMES: tuple[str, ...] = tuple(f.name for f in FIELDS)
+
+
+def field(name: str, where: str = "scenario") -> Field:
+    """The Field of "section.key"; ValueError naming `where`, the key and the known ones."""
+    section, _, key = name.partition(".")
+    if section not in SECTIONS or key not in SECTIONS[section]:
+        raise ValueError(
+            f"{where}: unknown scenario field {name!r}; expected one of {sorted(FIELD_NAMES)}"
+        )
+    return SECTIONS[section][key]
+
+
+def label(name: str) -> str:
+    """The axis label with unit of "section.key" ("observer.K_0" -> "K_0 [1/s]"); other names
+    (a metric) come back unchanged."""
+    section, _, key = name.partition(".")
+    f = SECTIONS.get(section, {}).get(key)
+    return f.label if f is not None else name
+
+
+def check_value(where: str, value: Any, kind: str, shape, check) -> Any:
+    """`value` if it is of `kind` ("float", "int", "str", "bool") and `shape` (() a number,
+    (n,) n numbers, None a list of any length) and passes `check` (see `Field`); else ValueError
+    that starts with `where` and says what was expected."""
+    if kind == "str":
+        if not isinstance(value, str):
+            raise ValueError(f"{where}: expected a string, got {type(value).__name__}")
+        if isinstance(check, tuple) and value not in check:
+            raise ValueError(f"{where}: expected one of {list(check)}, got {value!r}")
+        return value
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if kind == "int" and (isinstance(value, bool) or not isinstance(value, int)):
+        raise ValueError(f"{where}: expected an integer, got {value!r}")
+    flat = value if isinstance(value, list) else [value]
+    for v in flat:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise ValueError(f"{where}: expected numbers, got {value!r}")
+    arr = np.asarray(value, dtype=np.float64)
+    if shape is not None and arr.shape != shape:
+        want = "a number" if shape == () else f"a list of {shape[0]} numbers"
+        raise ValueError(f"{where}: expected {want}, got {value!r}")
+    if shape is None and arr.ndim != 1:
+        raise ValueError(f"{where}: expected a list of numbers, got {value!r}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{where}: values must be finite, got {value!r}")
+    if check == "nonneg" and np.any(arr < 0):
+        raise ValueError(f"{where}: expected values >= 0, got {value!r}")
+    if check == "pos" and np.any(arr <= 0):
+        raise ValueError(f"{where}: expected values > 0, got {value!r}")
+    if check == "unit" and np.any((arr < 0) | (arr > 1)):
+        raise ValueError(f"{where}: lambda must lie in [0, 1], got {value!r}")
+    if check == "unitvec" and not np.isclose(np.linalg.norm(arr), 1.0, atol=1e-6):
+        raise ValueError(f"{where}: expected a unit vector, got {value!r}")
+    return value
+
+
+def check_keys(doc: dict, source: str) -> None:
+    """ValueError naming `source` for a section or key of `doc` ({section: {key: value}}) that
+    the schema does not know, or a section that is not a table. Values are not checked."""
+    for section, body in doc.items():
+        if section not in SECTIONS:
+            raise ValueError(
+                f"{source}: unknown section [{section}]; expected one of {sorted(SECTIONS)}"
+            )
+        if not isinstance(body, dict):
+            raise ValueError(f"{source}: [{section}] must be a table")
+        for key in body:
+            if key not in SECTIONS[section]:
+                raise ValueError(
+                    f"{source}: unknown key {section}.{key}; "
+                    f"expected one of {sorted(SECTIONS[section])}"
+                )
+
+
+def defaults() -> dict[str, dict[str, Any]]:
+    """The default document {section: {key: value}}: the thesis's run (fresh lists)."""
+    out: dict[str, dict[str, Any]] = {}
+    for f in FIELDS:
+        out.setdefault(f.section, {})[f.key] = f.default_value
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# where the values land in Scenario
+
+
+def force_profile(force: dict, dtype) -> profiles.ForceProfile:
+    """The `ForceProfile` of a checked `[force]` table (kind, amplitude N, frequency Hz,
+    amplitude2 N and frequency2 Hz of the heartbeat, ramp_duration s, direction (3,), t_on s),
+    every leaf in `dtype`. "breathing" and "heartbeat" are sines; a ramp reaches `amplitude`
+    after `ramp_duration`."""
+    u = np.asarray(force["direction"], np.float64)
+    kind, amp, hz, t_on = force["kind"], force["amplitude"], force["frequency"], force["t_on"]
+    if kind == "none":
+        p = profiles.no_force(dtype)
+    elif kind == "constant":
+        p = profiles.constant(amp, u, t_on, dtype)
+    elif kind == "square":
+        p = profiles.square(amp, hz, u, t_on, dtype)
+    elif kind in ("sine", "breathing", "heartbeat"):
+        p = profiles.sine(amp, hz, u, t_on, dtype)
+    elif kind == "breathing_heartbeat":
+        p = profiles.breathing_heartbeat(
+            amp, hz, force["amplitude2"], force["frequency2"], u, t_on, dtype
+        )
+    elif kind == "ramp":
+        rate = amp / max(force["ramp_duration"], 1e-9)
+        p = profiles.ramp(rate, force["ramp_duration"], u, t_on, dtype)
+    else:
+        raise ValueError(f"force.kind: expected one of {list(_FORCE_KINDS)}, got {kind!r}")
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), p)
+
+
+# Scenario attributes that are containers of several fields ("gains.K_rcm" -> RCMGains(K_rcm=..))
+NESTED = {"gains": RCMGains, "contact": profiles.TrocarContact, "options": ControlOptions}
+# Scenario attributes built from a whole group of keys: {attribute: (section, builder)}
+COMPOSITES = {"force": ("force", force_profile)}
+
+
+def _attributes(static: bool) -> frozenset[str]:
+    return frozenset(p.split(".")[0] for f in FIELDS if f.static == static for p in f.to)
+
+
+STATIC_ATTRIBUTES: frozenset[str] = _attributes(True)
+TRACED_ATTRIBUTES: frozenset[str] = _attributes(False)
+if STATIC_ATTRIBUTES & TRACED_ATTRIBUTES:  # a container is all static or all traced
+    raise TypeError(f"schema: static and traced at once: {STATIC_ATTRIBUTES & TRACED_ATTRIBUTES}")
+PROGRAM_FIELDS: frozenset[str] = frozenset(f.name for f in FIELDS if f.fixes_program)
+
+
+def _assemble(cfg: dict, dtype, static: bool) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {}
+    for f in FIELDS:
+        if f.static != static:
+            continue
+        for path in f.to:
+            if path in COMPOSITES:
+                continue
+            head, _, attr = path.partition(".")
+            value = f.leaf(cfg[f.section][f.key], dtype)
+            if attr:
+                nested.setdefault(head, {})[attr] = value
+            else:
+                out[head] = value
+    for head, parts in nested.items():
+        out[head] = NESTED[head](**parts)
+    if not static:
+        for head, (section, build) in COMPOSITES.items():
+            out[head] = build(cfg[section], dtype)
+    return out
+
+
+def scenario_values(cfg: dict, dtype) -> dict[str, Any]:
+    """`Scenario`'s keyword arguments from a validated document ({section: {key: value}}, see
+    `scenario.validate`): traced leaves as arrays of `dtype` (the seed uint32), static fields as
+    Python values, containers (gains, contact, options, force) built."""
+    return {**_assemble(cfg, dtype, static=False), **_assemble(cfg, None, static=True)}
+
+
+def static_defaults() -> dict[str, Any]:
+    """The static `Scenario` attributes of the default document (no arrays: import-safe)."""
+    return _assemble(defaults(), None, static=True)

@@ -1,0 +1,245 @@
+"""One control period of the closed loop: the loop state, the logged row, and the step.
+
+One control step (dt): sense (encoder noise; velocity true or by differences as in the thesis
+code) -> RCM control law on the reference chain -> integrate (q_d, lambda) -> computed-torque
+joint controller on the nominal model -> external force at the tool's RCM point -> physics
+(`n_substeps` semi-implicit Euler steps of `dt / n_substeps`, `rcm_jax.loop.physics`) -> momentum
+observer (`Bdot qd` by `jax.jvp`) -> `f_hat = pinv(J_c^T) r` in base, world (eq. 5.7) and sensor
+frame (eq. 4.9) -> reaction moves the trocar reference.
+
+Each configuration's kinematics is computed once per step (`rcm_jax.core.kinematics.kinematics`):
+the reference chain q_d (read by the RCM law), the measurement q_meas (one forward-mode pass gives
+its kinematics, B and Bdot, which the joint controller, the observer and the force estimate
+share), and the simulated arm at the step's start (read by the external force, the first physics
+substep and the log row).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from rcm_jax.core import profiles
+from rcm_jax.core.dynamics import mass_matrix_and_derivative, rnea
+from rcm_jax.core.integrate import kahan_add
+from rcm_jax.core.kinematics import (
+    Kinematics,
+    ToolJacobians,
+    azimuth_world_to_base,
+    kinematics,
+    point_jacobian,
+    tool_jacobians,
+    world_to_base,
+)
+from rcm_jax.core.observer import ObserverState, force_from_residual, observer_init, observer_update
+from rcm_jax.core.params import ArmParams
+from rcm_jax.core.rcm import RCMTarget, p6_target, rcm_control, rcm_point, scheduled_value
+from rcm_jax.loop.physics import PHYSICS, Models
+from rcm_jax.loop.scenario import Scenario
+
+DIVERGED_Q = 1e3  # rad: a joint beyond this (or any non-finite state) flags divergence
+
+
+class LoopState(NamedTuple):
+    q: jax.Array  # (7,) rad, simulated arm
+    qd: jax.Array  # (7,) rad/s
+    q_d: jax.Array  # (7,) rad, reference from the RCM law
+    lam: jax.Array  # ()
+    x_comp: jax.Array  # (8,) compensation of the compensated sum of [q_d; lam]
+    observer: ObserverState
+    trocar_ref: jax.Array  # (3,) m world, the reference that reaction moves
+    q_meas_prev: jax.Array  # (7,) rad, for velocity by differences
+    key: jax.Array
+    t: jax.Array  # () s, = k dt
+    k: jax.Array  # () int32 control steps taken (t from it: summing dt drifts in float32)
+    diverged: jax.Array  # () bool
+
+
+class Trajectory(NamedTuple):
+    """Logged every `log_every` steps; leading axis = sample. World frame unless named."""
+
+    t: jax.Array  # (S,) s
+    q: jax.Array  # (S, 7) rad
+    qd: jax.Array  # (S, 7) rad/s
+    lam: jax.Array  # (S,)
+    lambda_d: jax.Array  # (S,)
+    p_rcm: jax.Array  # (S, 3) m, RCM point of the simulated arm
+    trocar_ref: jax.Array  # (S, 3) m
+    trocar_true: jax.Array  # (S, 3) m, the true incision point
+    f_ext: jax.Array  # (S, 3) N applied
+    f_hat: jax.Array  # (S, 3) N estimated, world (eq. 5.7)
+    f_hat_sensor: jax.Array  # (S, 3) N estimated, sensor frame 7 (eq. 4.9)
+    wrench_hat: jax.Array  # (S, 6) N, N*m 6-D estimate [f; m about the RCM point], world
+    tau_ext: jax.Array  # (S, 7) N*m true external joint torque J_c^T f_ext
+    residual: jax.Array  # (S, 7) N*m observer residual r
+    tau_cmd: jax.Array  # (S, 7) N*m commanded joint torque
+    e_rcm: jax.Array  # (S,) m, |trocar_ref - P_rcm| of the simulated arm
+    e_task: jax.Array  # (S,) m, |t_d - P6| of the simulated arm
+    diverged: jax.Array  # (S,) bool
+
+
+class ToolState(NamedTuple):
+    """The tool of one arm in the world frame, with the base-frame pass it came from."""
+
+    jac: ToolJacobians  # base frame: P6, P7 (3,) m and their linear Jacobians (3, 7)
+    p6: jax.Array  # (3,) m world
+    p7: jax.Array  # (3,) m world
+    v6: jax.Array  # (3,) m/s world
+    v7: jax.Array  # (3,) m/s world
+    p_rcm: jax.Array  # (3,) m world, P6 + lam (P7 - P6)
+
+
+def tool_state(params: ArmParams, kin: Kinematics, qd, lam) -> ToolState:
+    """World-frame P6, P7, their velocities and P_rcm from a kinematics pass (eq. 3.5, 5.8)."""
+    jac = tool_jacobians(kin)
+    R = params.T_world_base[:3, :3]
+    t = params.T_world_base[:3, 3]
+    return ToolState(
+        jac=jac,
+        p6=R @ jac.p6 + t,
+        p7=R @ jac.p7 + t,
+        v6=R @ (jac.J6 @ qd),
+        v7=R @ (jac.J7 @ qd),
+        p_rcm=R @ rcm_point(jac.p6, jac.p7, lam) + t,
+    )
+
+
+def external_force(sc: Scenario, true: ArmParams, kin: Kinematics, qd, lam, t):
+    """The force on the tool of the simulated arm (kinematics pass `kin` at its q).
+
+    Returns (world force (3,) N, its point in DH frame 7 (3,) m, the tool state)."""
+    st = tool_state(true, kin, qd, lam)
+    f_contact, _, s_c = profiles.contact_force(sc.contact, t, st.p6, st.p7, st.v6, st.v7)
+    f_profile = profiles.force_at(sc.force, t)
+    # The profile acts at the RCM point, the tissue at the incision point of the tool.
+    lam_c = jnp.where(sc.contact.stiffness > 0, s_c, lam)
+    p_app_b = st.jac.p6 + lam_c * (st.jac.p7 - st.jac.p6)
+    T7 = kin.frames[7]
+    p_local = T7[:3, :3].T @ (p_app_b - T7[:3, 3])
+    return f_profile + f_contact, p_local, st
+
+
+def init_state(models: Models, sc: Scenario) -> LoopState:
+    q0 = sc.q0
+    zeros = jnp.zeros_like(q0)
+    return LoopState(
+        q=q0,
+        qd=zeros,
+        q_d=q0,
+        x_comp=jnp.zeros(8, q0.dtype),
+        lam=sc.lambda0,
+        observer=observer_init(models.nominal, q0, zeros),
+        trocar_ref=sc.trocar_world,
+        q_meas_prev=q0,
+        key=jax.random.PRNGKey(sc.seed),
+        t=jnp.zeros((), q0.dtype),
+        k=jnp.zeros((), jnp.int32),
+        diverged=jnp.zeros((), bool),
+    )
+
+
+def control_step(models: Models, sc: Scenario, s: LoopState):
+    """One control period. Returns (new state, logged row)."""
+    nominal, dt = models.nominal, sc.dt
+    t = s.t
+    # --- sensing
+    key, k_noise = jax.random.split(s.key)
+    q_meas = s.q + sc.noise_std * jax.random.normal(k_noise, (7,), s.q.dtype)
+    qd_meas = (q_meas - s.q_meas_prev) / dt if sc.velocity == "difference" else s.qd
+    # --- RCM control law on the reference chain (base frame)
+    lambda_d = scheduled_value(sc.schedule_times, sc.schedule_values, t)
+    target = RCMTarget(
+        world_to_base(nominal, s.trocar_ref),
+        lambda_d,
+        sc.gamma_d,
+        azimuth_world_to_base(nominal, sc.psi_d_world),
+    )
+    xdot, _ = rcm_control(nominal, sc.gains, s.q_d, s.lam, target, sc.options)
+    x_d, x_comp = kahan_add(jnp.concatenate([s.q_d, s.lam[None]]), s.x_comp, dt * xdot)
+    q_d, lam = x_d[:7], jnp.clip(x_d[7], 0.0, 1.0)
+    # --- computed-torque joint controller on the nominal model
+    with jax.named_scope("joint_controller"):
+        meas = mass_matrix_and_derivative(nominal, q_meas, qd_meas)  # kinematics, B, Bdot
+        n = rnea(nominal, q_meas, qd_meas, jnp.zeros_like(q_meas), kin=meas.kin)
+        tau = meas.B @ (sc.K_P * (q_d - q_meas) + sc.K_D * (xdot[:7] - qd_meas)) + n
+    # --- environment and physics
+    kin_true = kinematics(models.true, s.q)
+    f_world, p_local, st_true = external_force(sc, models.true, kin_true, s.qd, s.lam, t)
+    q, qd = PHYSICS[sc.backend](models, sc, s.q, s.qd, tau, f_world, p_local, kin=kin_true)
+    # --- observer on this period's measurement and torque, and force estimate
+    obs = observer_update(nominal, sc.K_0, s.observer, q_meas, qd_meas, tau, dt, n=n, mass=meas)
+    jac = tool_jacobians(meas.kin)
+    J_c = jac.J6 + s.lam * (jac.J7 - jac.J6)  # (3, 7), eq. 3.6 linear part
+    f_hat_b = force_from_residual(J_c, obs.r)
+    R_wb = nominal.T_world_base[:3, :3]
+    f_hat = R_wb @ f_hat_b  # eq. 5.7
+    frames = meas.kin.frames
+    p_rcm_b = rcm_point(jac.p6, jac.p7, s.lam)
+    J_w = point_jacobian(frames, 7, p_rcm_b)  # 6-D: force and moment about the RCM point
+    J_w = J_w.at[:3].set(J_c)
+    wrench_b = force_from_residual(J_w, obs.r)
+    wrench = jnp.concatenate([R_wb @ wrench_b[:3], R_wb @ wrench_b[3:]])
+    f_hat_sensor = frames[7][:3, :3].T @ f_hat_b  # eq. 4.9 (force part at the flange sensor)
+    # --- reaction: move the trocar reference (x, y) with the estimated world force
+    xy = jnp.array([1.0, 1.0, 0.0], f_hat.dtype)
+    if sc.reaction == "threshold":
+        # thesis code: a fixed step per control cycle of its simulator (reaction_period)
+        tick = jnp.floor((t + dt) / sc.reaction_period) > jnp.floor(t / sc.reaction_period)
+        move = sc.reaction_step * jnp.sign(f_hat) * (jnp.abs(f_hat) > sc.reaction_threshold)
+        trocar_ref = s.trocar_ref + xy * jnp.where(tick, move, 0.0)
+    elif sc.reaction == "admittance":
+        trocar_ref = s.trocar_ref + dt * sc.K_react * xy * f_hat
+    else:
+        trocar_ref = s.trocar_ref
+    # --- bookkeeping and divergence (a diverged member keeps NaN in its own row only)
+    finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
+    diverged = s.diverged | ~finite | jnp.any(jnp.abs(q) > DIVERGED_Q)
+    nan = jnp.asarray(jnp.nan, q.dtype)
+    q = jnp.where(diverged, nan, q)
+    qd = jnp.where(diverged, nan, qd)
+    new = LoopState(
+        q=q,
+        qd=qd,
+        q_d=q_d,
+        x_comp=x_comp,
+        lam=lam,
+        observer=obs,
+        trocar_ref=trocar_ref,
+        q_meas_prev=q_meas,
+        key=key,
+        t=(s.k + 1).astype(t.dtype) * dt,
+        k=s.k + 1,
+        diverged=diverged,
+    )
+    # --- log row (state at the start of this period, estimates of this period)
+    T7 = kin_true.frames[7]
+    p_app_b = T7[:3, :3] @ p_local + T7[:3, 3]
+    J_app = point_jacobian(kin_true.frames, 7, p_app_b)[:3]
+    p_inc, _ = sc.contact.incision(t)
+    trocar_true = jnp.where(sc.contact.stiffness > 0, p_inc, sc.trocar_world)
+    row = Trajectory(
+        t=t,
+        q=s.q,
+        qd=s.qd,
+        lam=s.lam,
+        lambda_d=lambda_d,
+        p_rcm=st_true.p_rcm,
+        trocar_ref=s.trocar_ref,
+        trocar_true=trocar_true,
+        f_ext=f_world,
+        f_hat=f_hat,
+        f_hat_sensor=f_hat_sensor,
+        wrench_hat=wrench,
+        tau_ext=J_app.T @ (R_wb.T @ f_world),
+        residual=obs.r,
+        tau_cmd=tau,
+        e_rcm=jnp.linalg.norm(s.trocar_ref - st_true.p_rcm),
+        e_task=jnp.linalg.norm(
+            p6_target(target.p_trocar, lambda_d, nominal.tool_offset, sc.gamma_d, target.psi_d)
+            - st_true.jac.p6
+        ),
+        diverged=s.diverged,
+    )
+    return new, row
