@@ -35,6 +35,7 @@ from rcm_jax.apps.runtime import (
     use_headless_matplotlib,
 )
 from rcm_jax.core.dynamics import (
+    MassMatrixPass,
     beta,
     coriolis_matrix,
     coriolis_torque,
@@ -42,16 +43,23 @@ from rcm_jax.core.dynamics import (
     forward_dynamics,
     gravity_torque,
     mass_matrix,
+    mass_matrix_and_derivative,
     mass_matrix_dot_qd,
     mass_matrix_ne,
     rnea,
 )
 from rcm_jax.core.kinematics import (
+    Kinematics,
+    ToolJacobians,
+    azimuth_world_to_base,
+    base_to_world,
     dh_transform,
     forward_kinematics,
     geometric_jacobian,
     p6_p7,
     p6_p7_jacobians,
+    tool_jacobians,
+    world_to_base,
 )
 from rcm_jax.core.observer import (
     ObserverState,
@@ -84,6 +92,7 @@ from rcm_jax.core.profiles import (
 from rcm_jax.core.rcm import (
     ControlOptions,
     RCMGains,
+    RCMInfo,
     RCMTarget,
     joint_range_cost,
     p6_target,
@@ -95,10 +104,11 @@ from rcm_jax.core.rcm import (
     rcm_jacobian_of,
     rcm_point,
     rcm_point_of,
+    scheduled_value,
     thesis_gains,
 )
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 # Public names loaded on first use: name -> the module that defines it.
 _LAZY = {
@@ -147,18 +157,8 @@ __all__ = [
     "Q_CONV",
     "XLA_CPU_FLAG",
     "XLA_CPU_FLAGS",
-    "ArmParams",
-    "ControlOptions",
-    "ForceProfile",
-    "KinematicLog",
-    "LambdaSchedule",
-    "Metrics",
-    "ObserverState",
-    "RCMGains",
-    "RCMTarget",
-    "Scenario",
-    "Trajectory",
-    "TrocarContact",
+    "azimuth_world_to_base",
+    "base_to_world",
     "batch_metrics",
     "beta",
     "breathing_heartbeat",
@@ -183,6 +183,7 @@ __all__ = [
     "make_params",
     "make_scenario",
     "mass_matrix",
+    "mass_matrix_and_derivative",
     "mass_matrix_dot_qd",
     "mass_matrix_ne",
     "matmul_precision",
@@ -206,6 +207,7 @@ __all__ = [
     "require_consistent",
     "rnea",
     "rollout",
+    "scheduled_value",
     "simulate",
     "simulate_batch",
     "simulate_kinematic",
@@ -214,8 +216,26 @@ __all__ = [
     "stack",
     "thesis_gains",
     "tile",
+    "tool_jacobians",
     "trajectory_metrics",
     "use_headless_matplotlib",
+    "world_to_base",
+    "ArmParams",
+    "ControlOptions",
+    "ForceProfile",
+    "KinematicLog",
+    "Kinematics",
+    "LambdaSchedule",
+    "MassMatrixPass",
+    "Metrics",
+    "ObserverState",
+    "RCMGains",
+    "RCMInfo",
+    "RCMTarget",
+    "Scenario",
+    "ToolJacobians",
+    "Trajectory",
+    "TrocarContact",
 ]
 
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import platform
-import time
 from pathlib import Path
 
 import jax
@@ -21,24 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import rcm_jax
-from rcm_jax.apps.bench.suite import thesis_members
+from rcm_jax.apps.bench import thesis_members, timed
 from rcm_jax.loop import sim
 from rcm_jax.loop.metrics import batch_metrics, summarize
-
-
-def members(n: int, duration: float, backend: str, seed: int = 0):
-    return thesis_members(n, duration, backend, seed)
-
-
-def timed(batch):
-    t0 = time.perf_counter()
-    traj = sim.simulate_batch(batch)
-    jax.block_until_ready(traj)
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    traj = sim.simulate_batch(batch)
-    jax.block_until_ready(traj)
-    return traj, first, time.perf_counter() - t0
 
 
 def main(argv=None):
@@ -49,6 +33,7 @@ def main(argv=None):
     ap.add_argument("--check", type=int, default=64, help="members compared across backends")
     ap.add_argument("--out", default="results/batch_scale.md")
     args = ap.parse_args(argv)
+    rcm_jax.configure_xla_cpu()  # before the first JAX computation: XLA reads its flags once
     p = rcm_jax.lwr4plus()
     sizes = [int(s) for s in args.sizes.split(",")]
     backends = args.backends.split(",")
@@ -67,8 +52,8 @@ def main(argv=None):
     trajs = {}
     for backend in backends:
         for n in sizes:
-            batch = members(n, args.duration, backend)
-            traj, first, run = timed(batch)
+            batch = thesis_members(n, args.duration, backend)
+            first, run, traj = timed(sim.simulate_batch, batch, repeats=1)  # compile, then run
             m = batch_metrics(traj, batch, p.q_min, p.q_max)
             steps = batch.n_steps
             rate = n * steps / run

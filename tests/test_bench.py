@@ -1,4 +1,4 @@
-"""`rcm-jax bench` (`rcm_jax.apps.bench.suite`): the report and its target verdicts.
+"""`rcm-jax bench` (`rcm_jax.apps.bench`): the report and its target verdicts.
 
 Throughputs are never asserted here (benchmarks report them; timed unit tests would be flaky):
 the tests check that a tiny run produces a well-formed report from real measurements and that
@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rcm_jax.apps.bench import reference as bench_ref
-from rcm_jax.apps.bench import suite as bench
+from rcm_jax.apps import bench
+from rcm_jax.apps.bench import kernels, trace, xla_program
 from rcm_jax.apps.cli import main
 
 pytestmark = pytest.mark.float32
@@ -124,14 +124,25 @@ def test_target_verdicts_use_the_matching_rows():
 
 
 def test_random_states_lie_within_the_joint_limits():
-    """rcm_jax and the references are timed on the same states (bench_ref.random_states)."""
+    """rcm_jax and the references are timed on the same states (reference.random_states)."""
+    from rcm_jax.apps.bench.reference import data
     from rcm_jax.core.params import lwr4plus
 
-    assert bench.random_states is bench_ref.random_states
+    assert kernels.random_states is data.random_states
     q, qd, qdd = bench.random_states(500)
     p = lwr4plus()
     assert q.shape == qd.shape == qdd.shape == (500, 7)
     assert np.all(q >= np.asarray(p.q_min)) and np.all(q <= np.asarray(p.q_max))
+
+
+def test_compile_part_snippets_import_public_modules():
+    """The bodies that the "compile" part times in fresh interpreters import modules that exist
+    (a stale path fails only in the subprocess, after a full run) and parse."""
+    from rcm_jax.apps.bench import compile_time
+
+    for name, (imports, body) in compile_time.BODIES.items():
+        exec(compile(imports, name, "exec"), {})
+        compile(body, name, "exec")
 
 
 def test_kernel_profile_maps_thunks_to_named_scopes():
@@ -141,14 +152,17 @@ def test_kernel_profile_maps_thunks_to_named_scopes():
     assert sum(r["share"] for r in rows) == pytest.approx(1.0)
     assert all(r["us_per_batch"] > 0 and r["thunks"] >= 1 for r in rows)
     scopes = {r["scope"] for r in rows}
-    assert "rnea/forward_kinematics" in scopes
+    # under rnea, at any depth (the kinematics pass wraps it: rnea/kinematics/forward_kinematics)
+    assert any(s.startswith("rnea/") and "forward_kinematics" in s.split("/") for s in scopes)
     assert all(r["op"] for r in rows)
 
 
 def test_rollout_profile_splits_a_control_step():
     """The rollout profile's first row sums up a step; the other rows split its device time
     (summing back to it) over the loop's named scopes, without the loop's own scope names."""
-    rows = bench.rollout_profile("model", 4, steps=20, top=40)
+    # every (scope, op) row: the observer's own work is small (the joint controller's kinematics
+    # pass computes B and n for it), so it ranks below the top 40
+    rows = bench.rollout_profile("model", 4, steps=20, top=1000)
     head, parts = rows[0], rows[1:]
     assert head["scope"] == "(one control step)" and head["steps"] == 20
     assert head["kernels_per_step"] >= 1 and head["wall_us_per_step"] > 0
@@ -167,14 +181,14 @@ def test_hlo_op_table_reads_opcode_and_scope():
         'metadata={op_name="jit(<lambda>)/vmap(rnea)/forward_kinematics/dot_general" x=1}\n'
         "  ROOT %t = (f64[3]{0}, f64[3]{0}) tuple(%x, %y)\n"
     )
-    ops = bench._hlo_ops(text)
+    ops = xla_program.hlo_ops(text)
     assert ops["dot.4"] == ("dot", "jit(<lambda>)/vmap(rnea)/forward_kinematics/dot_general")
     assert ops["t"] == ("tuple", "")
-    assert bench._scope(ops["dot.4"][1]) == "rnea/forward_kinematics"
+    assert xla_program.scope_of(ops["dot.4"][1]) == "rnea/forward_kinematics"
     gpu_name = "jit(run)/while/body/eval_jaxpr/eval_jaxpr/rcm_control/jit(solve)/custom-call"
-    assert bench._scope(gpu_name) == "rcm_control/jit(solve)"
-    assert bench._op_class("dot.4", "dot") == "dot_general"
-    assert bench._op_class("bitcast_concatenate_fusion.1", "fusion") == "concatenate (stack)"
+    assert xla_program.scope_of(gpu_name) == "rcm_control/jit(solve)"
+    assert xla_program.op_class("dot.4", "dot") == "dot_general"
+    assert xla_program.op_class("bitcast_concatenate_fusion.1", "fusion") == "concatenate (stack)"
 
 
 def test_gpu_trace_keeps_the_stream_lines_only():
@@ -188,16 +202,37 @@ def test_gpu_trace_keeps_the_stream_lines_only():
         (7, 12): "XLA Modules",
         (7, 13): "XLA Ops",
     }
-    assert bench._device_threads(pids, threads) == {(7, 10), (7, 11)}
+    assert trace.device_threads(pids, threads) == {(7, 10), (7, 11)}
     unnamed_streams = {
         (7, 10): "cuda 0",
         (7, 12): "XLA Modules",
         (7, 13): "XLA Ops",
         (7, 14): "Steps",
     }
-    assert bench._device_threads(pids, unnamed_streams) == {(7, 10)}
-    assert bench._device_threads(pids, {(1, 1): "python"}) is None  # GPU lines not named
-    assert bench._device_threads({1: "/host:CPU"}, threads) is None  # a CPU trace
-    total, count = bench._by_scope([("command_buffer", 5.0), ("command_buffer", 3.0)], {})
+    assert trace.device_threads(pids, unnamed_streams) == {(7, 10)}
+    assert trace.device_threads(pids, {(1, 1): "python"}) is None  # GPU lines not named
+    assert trace.device_threads({1: "/host:CPU"}, threads) is None  # a CPU trace
+    total, count = trace.by_scope([("command_buffer", 5.0), ("command_buffer", 3.0)], {})
     assert total == {("-", "CUDA graph (command buffer)"): 8.0}
     assert count[("-", "CUDA graph (command buffer)")] == 2
+
+
+def test_step_cost_counts_one_control_step_as_traced_and_compiled():
+    """The step-cost rows come from XLA's cost analysis of the step program: flops and bytes
+    per member, as traced and as compiled, both of the size of a control step (XLA counts
+    3.3e4 flops for the thesis step on this CPU), and the traced program's sine ops."""
+    from rcm_jax.apps.bench.step_cost import step_cost
+
+    (row,) = step_cost(["model"], 2)
+    assert row["code"].startswith("this checkout") and row["batch"] == 2
+    for key in ("traced", "compiled"):
+        assert 1e4 < row[f"{key}_flops_per_member"] < 1e6, row
+        assert 1e4 < row[f"{key}_bytes_per_member"] < 1e7, row
+    assert row["traced_sine_ops"] > 0, row
+
+
+def test_step_cost_names_a_revision_it_cannot_find():
+    from rcm_jax.apps.bench.step_cost import step_cost
+
+    with pytest.raises(ValueError, match="--baseline-rev no-such-rev"):
+        step_cost(["model"], 2, baseline_rev="no-such-rev")

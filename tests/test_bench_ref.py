@@ -17,21 +17,23 @@ import pytest
 
 import rcm_jax
 from rcm_jax.apps.bench import reference as bench_ref
-from rcm_jax.apps.bench import suite as bench
+from rcm_jax.apps.bench import thesis_members
+from rcm_jax.apps.bench.reference import spec as ref_spec
 from rcm_jax.core import profiles
 from rcm_jax.core.dynamics import crba, mass_matrix_dot_qd, rnea
 from rcm_jax.core.kinematics import p6_p7_jacobians
+from rcm_jax.core.params import Q_CONV
 from rcm_jax.core.rcm import ControlOptions, RCMGains, RCMTarget, rcm_control, thesis_gains
 from rcm_jax.loop import sim
 
-DURATION = 0.2  # s: force on at 0.1 s (bench.thesis_members)
+DURATION = 0.2  # s: force on at 0.1 s (thesis_members)
 Q_OFF = np.array([0.05, -0.04, 0.03, 0.06, -0.05, 0.04, 0.1])  # rad, member 1 starts off the RCM
 
 
 def _bench_batch():
-    """bench.thesis_members(2, ...) with member 1 started away from the converged pose, so that
+    """thesis_members(2, ...) with member 1 started away from the converged pose, so that
     the RCM law and the joint controller work (|q - q0| reaches 7e-3 rad in 0.2 s)."""
-    batch = bench.thesis_members(2, DURATION, "model", log_every=1)
+    batch = thesis_members(2, DURATION, "model", log_every=1)
     q0 = np.asarray(batch.q0, np.float64).copy()
     q0[1] += Q_OFF
     return batch.replace(q0=jnp.asarray(q0, batch.q0.dtype))
@@ -103,6 +105,36 @@ def test_unsupported_scenario_fields_are_named(rollouts_x64):
         bench_ref.member_specs(batch, [2])
 
 
+def test_member_specs_read_every_leaf_from_the_scenario_pytree(rollouts_x64):
+    """The per-member inputs are the Scenario's own leaves by pytree path: each equals the
+    batch's leaf (float64), and every traced leaf is read, left out as an unsupported feature,
+    or outside the loop."""
+    batch = rollouts_x64[0]
+    spec, static = bench_ref.member_specs(batch)
+    assert set(spec) == set(ref_spec.LOOP_LEAVES)
+    np.testing.assert_array_equal(spec["gains.K_rcm"], np.asarray(batch.gains.K_rcm))
+    np.testing.assert_array_equal(spec["force.sine_amp"], np.asarray(batch.force.sine_amp))
+    assert all(v.dtype == np.float64 and v.shape[0] == 2 for v in spec.values())
+    assert static["n_steps"] == batch.n_steps and static["log_every"] == 1
+    one, _ = bench_ref.member_specs(jax.tree_util.tree_map(lambda x: x[1], batch))
+    np.testing.assert_array_equal(one["q0"], spec["q0"][1:])  # unbatched: a batch of one
+    left_out = {p for f in ref_spec.UNSUPPORTED.values() for p in (*f.traced, *f.inert)}
+    paths = set(bench_ref.leaf_paths(batch))
+    assert paths == set(ref_spec.LOOP_LEAVES) | left_out | set(ref_spec.OUTSIDE_THE_LOOP)
+
+
+def test_a_scenario_leaf_the_reference_does_not_know_fails(rollouts_x64, monkeypatch):
+    """A traced leaf that the reference neither reads nor declares unsupported (as a new
+    Scenario field would be) is an error naming it, not silently ignored."""
+    batch, read = rollouts_x64[0], ref_spec.LOOP_LEAVES
+    monkeypatch.setattr(ref_spec, "LOOP_LEAVES", tuple(p for p in read if p != "force.sine2_hz"))
+    with pytest.raises(ValueError, match=r"does not know the Scenario leaves \['force.sine2_hz'\]"):
+        bench_ref.member_specs(batch)
+    monkeypatch.setattr(ref_spec, "LOOP_LEAVES", (*read, "gains.K_new"))
+    with pytest.raises(ValueError, match=r"do not exist: \['gains.K_new'\]"):
+        bench_ref.member_specs(batch)
+
+
 # ------------------------------------------------------------------------------ building blocks
 
 
@@ -114,7 +146,7 @@ def test_nominal_dynamics_from_mujoco_equal_rcm_jax(params):
     B, n, bdq = np.zeros((b, 7, 7)), np.zeros((b, 7)), np.zeros((b, 7))
     J6, J7 = np.zeros((b, 3, 7)), np.zeros((b, 3, 7))
     qd[0] = 0.0  # at rest the difference is skipped: Bdot qd = 0 exactly
-    arm = bench_ref._Arm()
+    arm = bench_ref.ReferenceArm()
     arm.nominal(q, qd, B, n, bdq, J6, J7)
     B_ref = np.asarray(jax.vmap(lambda x: crba(params, x))(q))
     n_ref = np.asarray(jax.vmap(lambda x, v: rnea(params, x, v, jnp.zeros(7)))(q, qd))
@@ -137,7 +169,7 @@ def test_rcm_law_equals_rcm_control(params, rng, extended, pinv, weight_lambda):
     opt = dict(extended=extended, pinv=pinv, weight_lambda=weight_lambda)
     options = ControlOptions(**opt)
     b = 6
-    q = np.asarray(bench.Q_CONV) + rng.normal(0, 0.1, (b, 7))
+    q = np.asarray(Q_CONV) + rng.normal(0, 0.1, (b, 7))
     lam = np.array([0.0, 0.03, 0.5, 0.5, 0.96, 1.0])
     p_trocar = np.array([-0.5, -0.5, -0.3]) + rng.normal(0, 0.02, (b, 3))
     lambda_d = rng.uniform(0.3, 0.9, b)
@@ -183,10 +215,8 @@ def test_force_profiles_equal_rcm_jax():
     ]
     ts = np.linspace(0.0, 3.0, 31)
     for p in kinds:
-        spec = {
-            f"force_{f.name}": np.asarray(getattr(p, f.name))[None] for f in dataclasses.fields(p)
-        }
-        got = np.stack([bench_ref.force_at(spec, t)[0] for t in ts])
+        force = {f.name: np.asarray(getattr(p, f.name))[None] for f in dataclasses.fields(p)}
+        got = np.stack([bench_ref.force_at(force, t)[0] for t in ts])
         want = np.stack([np.asarray(profiles.force_at(p, t)) for t in ts])
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 

@@ -510,9 +510,11 @@ def test_diverging_member_is_flagged_and_isolated(main, solo):
     assert not main.metrics.diverged[others].any()
     assert np.all(np.isfinite(main.traj.q[others]))
     assert np.all(np.isfinite(main.metrics.estimation_rms[others]))
-    # the members beside it are exactly their solo runs
+    # the members beside it are their solo runs, to the float32 rounding of a vmapped against an
+    # unbatched program (the tolerance of test_batch_equals_solo_runs: measured up to 1.1e-6 rad
+    # at the wrist over 5 s; a NaN or state leaking from the diverging member would be O(1))
     for name in solo:
-        np.testing.assert_allclose(main.tr(name).q, solo[name].q, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(main.tr(name).q, solo[name].q, rtol=0, atol=1e-5)
     # summarize averages over the members that did not diverge
     vals = main.metrics.estimation_rms
     assert np.isnan(vals[main.index["diverging"]])

@@ -21,6 +21,9 @@ def test_readme_example_runs():
     assert namespace["xdot"].shape == (8,)
     # gradient at the singular start must be finite (DLS)
     assert np.all(np.isfinite(np.asarray(namespace["dgains"].K_rcm)))
+    # one kinematics pass: the forward-mode pass gives the CRBA matrix exactly, and Bdot
+    assert float(np.max(np.abs(np.asarray(namespace["mass"].B - namespace["B"])))) == 0.0
+    assert namespace["mass"].Bdot.shape == (7, 7)
     # closed loop: a faster observer tracks a 0.25 Hz force better (first-order lag ~ w/K_0)
     err = np.asarray(namespace["m"].estimation_rms_rel)
     assert namespace["traj"].f_hat.shape == (3, 200, 3)

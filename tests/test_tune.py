@@ -6,7 +6,7 @@ CPU), so the file compiles exactly two gradient programs, each with its forward 
   X64    `make_loss` jitted once (`_x64_loss`): model backend, 0.1 s (100 steps), log_every 1,
          admittance reaction, velocity 'true', batch of 1, default `LossWeights`. Every member
          (converged or singular start, contact on or off, clamp) differs only in traced leaves.
-  F32    `tune_run.compiled_loss` of `_tune_doc`: the same static scenario, params, member count
+  F32    `tune.compiled_loss` of `_tune_doc`: the same static scenario, params, member count
          and `LossWeights` in every tuning test, so its per-(weights, backend, dtype) cache and
          jit's own cache both hit.
 
@@ -29,14 +29,13 @@ import numpy as np
 import optax
 import pytest
 
-from rcm_jax.apps.tuning import loss as tune
+from rcm_jax.apps import tuning as tune
 from rcm_jax.apps.tuning import run as tune_run
 from rcm_jax.core import profiles
-from rcm_jax.core.params import lwr4plus, thesis_scenario_table
+from rcm_jax.core.params import Q_CONV, lwr4plus, thesis_scenario_table
 from rcm_jax.loop import sim
 from rcm_jax.loop.scenario import make_scenario
 
-Q_CONV = [-1.7549582, -2.0145941, 1.395171, -1.1897038, -0.80003202, -1.1183525, 0.0]
 Q_SINGULAR = [0.0] * 7  # the thesis start: J is singular there
 DT = 1e-3
 HORIZON = 0.1
@@ -67,7 +66,7 @@ def _fd_scenario(q0, contact=False, duration=HORIZON, extra=None, **control):
     )
     return make_scenario(
         {
-            "task": {"q0": q0},
+            "task": {"q0": list(q0)},
             "timing": {"duration": duration, "log_every": 1, "settle_time": 0.0},
             "force": {
                 "kind": "sine",
@@ -315,7 +314,7 @@ def _tune_doc(seed=0, **tune_over):
 
 
 def _val_losses(cfg, result):
-    _, evaluate, _ = tune_run.compiled_loss(cfg, result["val"])
+    _, evaluate, _ = tune.compiled_loss(cfg, result["val"])
     theta0 = tune.init(_first(result["train"]), cfg.params)
     before = float(evaluate(theta0, result["val"])[0])
     after = float(evaluate(result["best_theta"], result["val"])[0])
@@ -327,7 +326,7 @@ def _val_losses(cfg, result):
 def test_short_tuning_run_lowers_the_validation_loss(tmp_path):
     """Seed 0 measured: validation 0.208 -> 0.111 (also lowered for n = 4 and 8 members and
     learning rates 0.1-0.5); the bound 0.8 leaves wide margin."""
-    cfg = tune_run.load_tune_config(_tune_doc())
+    cfg = tune.load_tune_config(_tune_doc())
     result = tune_run.run_tuning(cfg, checkpoint=tmp_path / "ck.pkl", log=_quiet)
     assert result["finished"] and result["steps_done"] == 4 and result["skipped"] == 0
     before, after = _val_losses(cfg, result)
@@ -342,7 +341,7 @@ def test_short_tuning_run_lowers_the_validation_loss(tmp_path):
 def test_best_theta_is_never_worse_than_the_start_on_validation():
     # seed 2 draws training loads along x and validation loads along y; per-joint K_0 fitted to
     # the former (K0 of joint 4 lowered) is worse for the latter
-    cfg = tune_run.load_tune_config(_tune_doc(seed=2, learning_rate=0.1))
+    cfg = tune.load_tune_config(_tune_doc(seed=2, learning_rate=0.1))
     result = tune_run.run_tuning(cfg, log=_quiet)
     before, after = _val_losses(cfg, result)
     assert after <= before
@@ -351,7 +350,7 @@ def test_best_theta_is_never_worse_than_the_start_on_validation():
 @pytest.mark.slow
 @pytest.mark.float32
 def test_interrupted_run_resumes_to_the_uninterrupted_result(tmp_path):
-    cfg = tune_run.load_tune_config(_tune_doc())
+    cfg = tune.load_tune_config(_tune_doc())
     full = tune_run.run_tuning(cfg, checkpoint=tmp_path / "full.pkl", log=_quiet)
     part = tune_run.run_tuning(cfg, checkpoint=tmp_path / "part.pkl", max_steps=2, log=_quiet)
     assert not part["finished"] and part["steps_done"] == 2 and len(part["history"]) == 2
@@ -373,9 +372,9 @@ def test_interrupted_run_resumes_to_the_uninterrupted_result(tmp_path):
 def test_checkpoint_of_another_config_is_refused(tmp_path):
     ckpt = tmp_path / "ck.pkl"
     tune_run.run_tuning(
-        tune_run.load_tune_config(_tune_doc()), checkpoint=ckpt, max_steps=1, log=_quiet
+        tune.load_tune_config(_tune_doc()), checkpoint=ckpt, max_steps=1, log=_quiet
     )
-    other = tune_run.load_tune_config(_tune_doc(learning_rate=0.1))
+    other = tune.load_tune_config(_tune_doc(learning_rate=0.1))
     with pytest.raises(ValueError, match="another tuning file"):
         tune_run.run_tuning(other, checkpoint=ckpt, log=_quiet)
     # a checkpoint written by other rcm_jax code is refused too (its loss may differ)
@@ -387,7 +386,7 @@ def test_checkpoint_of_another_config_is_refused(tmp_path):
     with open(ckpt, "wb") as fh:
         pickle.dump(saved, fh)
     with pytest.raises(ValueError, match="other rcm_jax code"):
-        tune_run.run_tuning(tune_run.load_tune_config(_tune_doc()), checkpoint=ckpt, log=_quiet)
+        tune_run.run_tuning(tune.load_tune_config(_tune_doc()), checkpoint=ckpt, log=_quiet)
 
 
 @pytest.mark.slow
@@ -398,13 +397,13 @@ def test_non_finite_initial_loss_is_refused():
     doc = _tune_doc()
     doc["scenario"]["torque"] = {"K_P": [1e12] * 7}
     with pytest.raises(ValueError, match="initial loss is not finite"):
-        tune_run.run_tuning(tune_run.load_tune_config(doc), log=_quiet)
+        tune_run.run_tuning(tune.load_tune_config(doc), log=_quiet)
 
 
 @pytest.mark.slow
 @pytest.mark.float32
 def test_run_tuning_skips_and_counts_a_non_finite_gradient(monkeypatch):
-    cfg = tune_run.load_tune_config(_tune_doc())
+    cfg = tune.load_tune_config(_tune_doc())
     one = tune_run.run_tuning(cfg, max_steps=1, log=_quiet)
     real = tune_run.compiled_loss
 
@@ -429,6 +428,24 @@ def test_run_tuning_skips_and_counts_a_non_finite_gradient(monkeypatch):
         np.testing.assert_array_equal(two["theta"][name], one["theta"][name], err_msg=name)
 
 
+@pytest.mark.slow
+@pytest.mark.float32
+def test_random_search_draws_candidates_inside_the_search_box():
+    """Each candidate is log-uniform in SEARCH_BOX (K_0 as K0 dt, through the logit); the best
+    one's loss is the one reported."""
+    cfg = tune.load_tune_config(_tune_doc())
+    train = tune.scenario_set(cfg, cfg.set["n_train"], 0)
+    best, value = tune.random_search(cfg, 3, train)
+    _, evaluate, _ = tune.compiled_loss(cfg, train)
+    assert float(evaluate(best, train)[0]) == pytest.approx(value, rel=1e-6)
+    gains = tune.gains_of(best, DT)
+    assert set(gains) == set(cfg.params)
+    for name, g in gains.items():
+        lo, hi = tune.SEARCH_BOX[name]
+        x = np.asarray(g) * (DT if name == "K_0" else 1.0)
+        assert np.all(x >= lo * (1 - 1e-5)) and np.all(x <= hi * (1 + 1e-5)), name
+
+
 def _if_finite_state(state):
     """The optax.apply_if_finite state inside an optimizer state (wherever the chain puts it)."""
     if hasattr(state, "total_notfinite"):
@@ -442,7 +459,7 @@ def _if_finite_state(state):
 
 def test_optimizer_skips_and_counts_non_finite_updates():
     """optax.apply_if_finite around clip + adam: a NaN or inf anywhere skips the whole update."""
-    opt = tune_run._optimizer(tune_run.load_tune_config({}))
+    opt = tune.optimizer(tune.load_tune_config({}))
     theta = {"K_0": jnp.full(7, -4.6), "K_rcm": jnp.zeros(3)}
     state = opt.init(theta)
     grads = {"K_0": jnp.ones(7).at[2].set(jnp.nan), "K_rcm": jnp.ones(3)}
@@ -452,6 +469,7 @@ def test_optimizer_skips_and_counts_non_finite_updates():
         np.testing.assert_array_equal(after[name], theta[name])
     counter = _if_finite_state(state)
     assert int(counter.total_notfinite) == 1 and int(counter.notfinite_count) == 1
+    assert tune.skipped_updates(state) == 1  # what run_tuning reports as "skipped"
     grads = {"K_0": jnp.ones(7), "K_rcm": jnp.full(3, jnp.inf)}
     updates, state = opt.update(grads, state, after)
     after = optax.apply_updates(after, updates)
@@ -486,7 +504,7 @@ BAD_CONFIGS = [
 @pytest.mark.parametrize(("doc", "match"), BAD_CONFIGS, ids=[m for _, m in BAD_CONFIGS])
 def test_bad_tuning_file_is_rejected_naming_the_key(doc, match):
     with pytest.raises(ValueError, match=match):
-        tune_run.load_tune_config(doc)
+        tune.load_tune_config(doc)
 
 
 @pytest.mark.parametrize(
@@ -499,7 +517,7 @@ def test_bad_tuning_file_is_rejected_naming_the_key(doc, match):
 )
 def test_tuning_file_inconsistent_with_the_rollout_is_rejected_at_load(doc):
     with pytest.raises(ValueError, match=r"tune\.(horizon|params)"):
-        tune_run.load_tune_config(doc)
+        tune.load_tune_config(doc)
 
 
 def test_loss_weights_reject_negative_and_non_finite():
@@ -512,12 +530,12 @@ def test_loss_weights_reject_negative_and_non_finite():
 def test_shipped_default_tuning_file_loads():
     path = ROOT / "sweeps" / "tune_default.toml"
     doc = tomllib.loads(path.read_text())
-    cfg = tune_run.load_tune_config(path)
+    cfg = tune.load_tune_config(path)
     assert cfg.params == tuple(doc["tune"]["params"])
     assert cfg.weights == tune.LossWeights(**doc["loss"])
     assert cfg.scenario["reaction"]["mode"] == doc["scenario"]["reaction"]["mode"]
     assert cfg.horizon <= cfg.scenario["timing"]["duration"]
-    assert cfg.source_hash == tune_run.load_tune_config(doc).source_hash  # path or parsed dict
+    assert cfg.source_hash == tune.load_tune_config(doc).source_hash  # path or parsed dict
 
 
 # --------------------------------------------------------------------------------------------
@@ -532,7 +550,7 @@ def test_gains_fragment_parses_and_round_trips_the_gains():
         k: v + 0.7 * jnp.linspace(-1.0, 1.0, max(v.size, 1)).reshape(v.shape) + 0.1 * i
         for i, (k, v) in enumerate(theta0.items())
     }
-    doc = tomllib.loads(tune_run.gains_fragment(theta, sc.dt))
+    doc = tomllib.loads(tune.gains_fragment(theta, sc.dt))
     assert set(doc) == {"control", "observer", "reaction"}
     parsed = make_scenario(doc)
     want = tune.gains_of(theta, sc.dt)
@@ -550,7 +568,7 @@ def test_gains_fragment_parses_and_round_trips_the_gains():
     np.testing.assert_allclose(sc3.K_react, want["K_react"], rtol=1e-5)
     np.testing.assert_allclose(sc3.K_0, want["K_0"], rtol=1e-5)
     # tuning a subset writes only its sections
-    only_k0 = tomllib.loads(tune_run.gains_fragment({"K_0": theta["K_0"]}, sc.dt))
+    only_k0 = tomllib.loads(tune.gains_fragment({"K_0": theta["K_0"]}, sc.dt))
     assert set(only_k0) == {"observer"}
 
 
@@ -640,7 +658,7 @@ def test_nested_checkpointing_gives_the_same_gradient():
     memory for recomputation: its gradient equals the one without checkpointing."""
     sc = make_scenario(
         {
-            "task": {"q0": Q_CONV},
+            "task": {"q0": list(Q_CONV)},
             "timing": {"duration": 0.02, "log_every": 5, "settle_time": 0.0},
             "force": {"kind": "sine", "amplitude": 2.0, "frequency": 5.0, "t_on": 0.0},
             "observer": {"K_0": [80.0] * 7},

@@ -222,7 +222,7 @@ def main(argv=None) -> int:
     p = sub.add_parser("bench", help="throughputs side by side (see rcm_jax.apps.bench.suite)")
     p.add_argument(
         "--parts",
-        default="rollout,grad,memory,kernels,profile,rollout-profile,reference,compile",
+        default="rollout,grad,memory,kernels,profile,rollout-profile,step-cost,reference,compile",
     )
     p.add_argument("--backends", default="model,mjx")
     p.add_argument("--sizes", default="1,64,1024", help="batch sizes of the model backend")
@@ -238,6 +238,11 @@ def main(argv=None) -> int:
     p.add_argument("--ref-sizes", default="64", help="members of the CPU reference loop")
     p.add_argument(
         "--profile-steps", type=int, default=100, help="control steps of the rollout profile"
+    )
+    p.add_argument(
+        "--baseline-rev",
+        default=None,
+        help="step-cost: also measure this git revision of the checkout (e.g. a tag)",
     )
     p.add_argument("--repeats", type=int, default=3, help="timed calls per figure (median)")
     p.add_argument("--out", default=None, help="write the report here (markdown)")

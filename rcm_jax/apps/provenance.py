@@ -17,8 +17,9 @@ _PKG = Path(__file__).resolve().parents[1]
 
 # The numeric layers: every file under these package folders decides the numbers of every
 # result store. The applications (CLI, plots, benchmarks, progress output) are not among them,
-# so editing them invalidates nothing; a store adds the folder of its own application (a sweep
-# store `apps/sweep`, a tuning checkpoint `apps/tuning`).
+# so editing them invalidates nothing; a store adds the modules of its own application that
+# decide its numbers (a sweep's file format, members, chunk program, table and run loop; a tuning
+# run's config, loss and optimisation loop), not its progress bar or report.
 NUMERIC_SUBTREES = ("core", "loop", "data")
 SWEEP_CODE = tuple(f"apps/sweep/{m}.py" for m in ("spec", "members", "execute", "store", "run"))
 TUNING_CODE = tuple(f"apps/tuning/{m}.py" for m in ("config", "loss", "run"))

@@ -1,10 +1,11 @@
 """The closed loop, the middle layer: scenario, step, physics backends, rollouts, metrics.
 
-`scenario` (the Scenario pytree and its one schema; reads scenario TOML), `step` (loop state and
-one control step), `physics` (the `model` and `mjx` backends), `sim` (rollouts: one `lax.scan`,
-jit-compiled and batched), `kinematic_sim` (the kinematic RCM loop of thesis section 5.2),
-`metrics`, `mjcf` (the MJCF text and its loader) and `progress` (the pluggable sink that
-rollouts report to; the application layer brings the sink).
+`schema` (each scenario field declared once; validation, defaults, static fields, sweep
+fields and labels derive from it), `scenario` (the Scenario pytree; reads scenario TOML), `step`
+(loop state and one control step), `physics` (the `model` and `mjx` backends), `sim` (rollouts:
+one `lax.scan`, jit-compiled and batched), `kinematic_sim` (the kinematic RCM loop of thesis
+section 5.2), `metrics`, `mjcf` (the MJCF text and its loader) and `progress` (the pluggable
+sink that rollouts report to; the application layer brings the sink).
 
 May import: the standard library, NumPy, JAX, MuJoCo/MJX, `rcm_jax.core` and the loop's own
 modules; never `rcm_jax.apps` or `rcm_jax` itself (tests/test_layers.py checks it). It reads

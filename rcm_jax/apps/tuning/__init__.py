@@ -1,1 +1,55 @@
-"""TODO"""
+"""Gain tuning by gradient descent through whole closed-loop rollouts (`rcm-jax tune`).
+
+Modules: `loss` (the parametrisation of the gains and the differentiable loss), `config` (the
+tuning file and its scenario sets), `run` (optimizer, the loop with checkpoint and resume),
+`search` (the random-search baseline) and `report` (the comparison and the TOML fragment).
+"""
+
+from rcm_jax.apps.tuning.config import TuneConfig, load_tune_config, scenario_set
+from rcm_jax.apps.tuning.loss import (
+    SEARCH_BOX,
+    TUNABLE,
+    LossTerms,
+    LossWeights,
+    apply_gains,
+    gains_of,
+    init,
+    logit,
+    loss_terms,
+    make_loss,
+)
+from rcm_jax.apps.tuning.report import gains_fragment, write_report
+from rcm_jax.apps.tuning.run import (
+    compiled_loss,
+    nan_if_norm_overflows,
+    optimizer,
+    run_tuning,
+    save_checkpoint,
+    skipped_updates,
+)
+from rcm_jax.apps.tuning.search import random_search
+
+__all__ = [
+    "SEARCH_BOX",
+    "TUNABLE",
+    "LossTerms",
+    "LossWeights",
+    "TuneConfig",
+    "apply_gains",
+    "compiled_loss",
+    "gains_fragment",
+    "gains_of",
+    "init",
+    "load_tune_config",
+    "logit",
+    "loss_terms",
+    "make_loss",
+    "nan_if_norm_overflows",
+    "optimizer",
+    "random_search",
+    "run_tuning",
+    "save_checkpoint",
+    "scenario_set",
+    "skipped_updates",
+    "write_report",
+]

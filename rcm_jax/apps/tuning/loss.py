@@ -6,7 +6,7 @@ positive gains as logarithms, the observer gains as `K0_i dt = sigmoid(theta_i)`
 rematerialised rollout) and differentiated with `jax.value_and_grad`; the optimizer is
 `clip_by_global_norm -> adam(schedule)` inside `optax.apply_if_finite`, which skips and counts
 non-finite updates. Pure functions (`init`, `apply_gains`, `loss_terms`) are separate from the
-driver `run_tuning`, which checkpoints, resumes and reports.
+driver (`rcm_jax.apps.tuning.run`), which checkpoints, resumes and reports.
 """
 
 from __future__ import annotations
@@ -71,7 +71,9 @@ class LossTerms(NamedTuple):
         )
 
 
-def _logit(p):
+def logit(p):
+    """log(p / (1 - p)) for p in (0, 1), the inverse of `jax.nn.sigmoid`: the parameter of the
+    observer gains, theta = logit(K0 dt)."""
     return jnp.log(p) - jnp.log1p(-p)
 
 
@@ -85,7 +87,7 @@ def init(sc: Scenario, names: tuple[str, ...]) -> dict[str, jax.Array]:
     theta = {}
     for n in names:
         if n == "K_0":
-            theta[n] = _logit(jnp.clip(sc.K_0 * sc.dt, 1e-6, 1 - 1e-6))
+            theta[n] = logit(jnp.clip(sc.K_0 * sc.dt, 1e-6, 1 - 1e-6))
         elif n in ("K_rcm", "K_t", "K_lambda", "K_range"):
             theta[n] = jnp.log(jnp.maximum(getattr(sc.gains, n), 1e-6))
         else:

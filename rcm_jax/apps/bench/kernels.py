@@ -1,0 +1,85 @@
+"""The rcm_jax kernel rows of `rcm-jax bench` (part "kernels"): one arm's RNEA, mass matrix,
+Jacobians, RCM control step and observer step, jitted and vmapped over a batch of random states
+(the same states as the CPU references, `rcm_jax.apps.bench.reference`), with XLA's flop count.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from rcm_jax.apps.bench.reference.data import random_states
+from rcm_jax.apps.bench.timing import timed
+from rcm_jax.apps.bench.xla_program import cost
+from rcm_jax.core import dynamics, kinematics, observer, rcm
+from rcm_jax.core.params import Q_CONV, ArmParams, lwr4plus
+from rcm_jax.loop.scenario import make_scenario
+
+# name of the function in `kernel_fns`: (kernel, what rcm_jax computes)
+KERNELS = {
+    "rnea": ("rnea", "RNEA"),
+    "crba": ("mass_matrix", "CRBA"),
+    "mass_matrix_ne": ("mass_matrix", "7 Newton-Euler columns"),
+    "jacobians": ("jacobian", "P6/P7 Jacobians"),
+    "control_step": ("control_step", "RCM law eq. 3.10"),
+    "observer_step": ("observer_step", "observer + force estimate"),
+}
+
+
+def kernel_fns(params: ArmParams) -> dict:
+    """{name of KERNELS: f(q, qd, qdd) for one arm}: q, qd, qdd (7,) rad, rad/s, rad/s^2."""
+    sc = make_scenario({"task": {"q0": list(Q_CONV)}}, dtype=params.mass.dtype)
+    target = rcm.RCMTarget(
+        kinematics.world_to_base(params, sc.trocar_world), sc.lambda0, sc.gamma_d, sc.psi_d_world
+    )
+    K0 = sc.K_0
+
+    def control_step(q, qd, qdd):
+        xdot, _ = rcm.rcm_control(params, sc.gains, q, sc.lambda0, target, sc.options)
+        return xdot
+
+    def observer_step(q, qd, qdd):
+        st = observer.ObserverState(jnp.zeros_like(q), jnp.zeros_like(q))
+        new = observer.observer_update(params, K0, st, q, qd, qdd, 1e-3)
+        _, _, J6, J7 = kinematics.p6_p7_jacobians(params, q)
+        return observer.force_from_residual(J6 + sc.lambda0 * (J7 - J6), new.r)
+
+    return {
+        "rnea": lambda q, qd, qdd: dynamics.rnea(params, q, qd, qdd),
+        "crba": lambda q, qd, qdd: dynamics.crba(params, q),
+        "mass_matrix_ne": lambda q, qd, qdd: dynamics.mass_matrix_ne(params, q),
+        "jacobians": lambda q, qd, qdd: kinematics.p6_p7_jacobians(params, q)[2:],
+        "control_step": control_step,
+        "observer_step": observer_step,
+    }
+
+
+def kernel_program(kernel: str, n: int, x64: bool):
+    """(`kernel` jitted and vmapped over n states, the states `reference.random_states(n)`
+    (q, qd, qdd), each (n, 7), the dtype). Call inside `jax.enable_x64(x64)`, so the parameters
+    take that context's dtype."""
+    dtype = jnp.float64 if x64 else jnp.float32
+    fn = jax.jit(jax.vmap(kernel_fns(lwr4plus())[kernel]))
+    return fn, tuple(jnp.asarray(x, dtype) for x in random_states(n)), dtype
+
+
+def kernel_throughput(kernel: str, n: int, x64: bool = True, repeats: int = 5) -> dict:
+    """rcm_jax's `kernel` vmapped over n states, jitted; calls (arm evaluations) per second."""
+    with jax.enable_x64(x64):
+        fn, (q, qd, qdd), dtype = kernel_program(kernel, n, x64)
+        first, run, _ = timed(fn, q, qd, qdd, repeats=repeats)
+        flops = cost(fn.lower(q, qd, qdd), "flops")
+    name, what = KERNELS[kernel]
+    return dict(
+        part="kernels",
+        kernel=name,
+        impl=f"rcm_jax {what} (jit+vmap)",
+        batch=n,
+        dtype=str(jnp.dtype(dtype)),
+        threads="XLA",
+        compile_s=first - run,
+        run_s=run,
+        calls_per_s=n / run,
+        flops_per_call=None if flops is None else flops / n,
+        GFLOP_per_s=None if flops is None else flops / run / 1e9,
+    )

@@ -1,0 +1,123 @@
+"""The profile rows of `rcm-jax bench`: where the time of a kernel (part "profile") and of one
+control step of the closed loop (part "rollout-profile") goes, from JAX's profiler trace
+(`rcm_jax.apps.bench.trace`) and XLA's cost analysis (`rcm_jax.apps.bench.xla_program`): the
+"why" of the kernel and rollout rows.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from rcm_jax.apps.bench.kernels import KERNELS, kernel_program
+from rcm_jax.apps.bench.members import thesis_members
+from rcm_jax.apps.bench.timing import timed
+from rcm_jax.apps.bench.trace import by_scope, device_events, profile_trace, top_rows
+from rcm_jax.apps.bench.xla_program import cost, hlo_ops
+from rcm_jax.loop import sim
+
+
+def kernel_profile(kernel: str, n: int, x64: bool = True, repeats: int = 3, top: int = 8):
+    """Where XLA spends `kernel`'s time (vmapped over n states, jitted): JAX's profiler trace of
+    `repeats` calls; every thunk is mapped to its HLO instruction, and the time is summed by
+    (named scope, kind of op). Thunks of one call can overlap on several threads, so shares are
+    of the summed thunk time, not of wall time. Rows: the `top` largest, then the rest."""
+    with jax.enable_x64(x64):
+        fn, states, dtype = kernel_program(kernel, n, x64)
+        compiled = fn.lower(*states).compile()
+        ops = hlo_ops(compiled.as_text())
+        events, pids = profile_trace(compiled, states, repeats)
+    total, count = by_scope(device_events(events, pids, ops), ops)
+    if not total:
+        raise RuntimeError(f"kernel_profile: no thunk of {kernel}'s program in the trace")
+    all_us = sum(total.values())
+    name, what = KERNELS[kernel]
+    rows = []
+    for (scope, kind), us in top_rows(total, count, top):
+        rows.append(
+            dict(
+                part="profile",
+                kernel=name,
+                impl=f"rcm_jax {what} (jit+vmap)",
+                batch=n,
+                dtype=str(jnp.dtype(dtype)),
+                scope=scope,
+                op=kind,
+                thunks=count[(scope, kind)] // repeats,
+                us_per_batch=us / repeats,
+                share=us / all_us,
+            )
+        )
+    return rows
+
+
+def step_cost(backend: str, n: int) -> tuple[float | None, float | None]:
+    """XLA's (flops, bytes accessed) per member of one control step compiled on its own, vmapped
+    over n bench members (a rollout's loop body; XLA's cost analysis does not count loop trips).
+    None where the backend does not report them."""
+    batch = thesis_members(n, 0.01, backend)
+    inputs = sim.inputs_for(batch)
+
+    def init(sc):
+        return sim.init_state(sim.models_for(*inputs, sc), sc)
+
+    def step(sc, s):
+        return sim.control_step(sim.models_for(*inputs, sc), sc, s)
+
+    compiled = jax.jit(jax.vmap(step)).lower(batch, jax.jit(jax.vmap(init))(batch)).compile()
+    flops, nbytes = cost(compiled, "flops"), cost(compiled, "bytes accessed")
+    return (None if flops is None else flops / n), (None if nbytes is None else nbytes / n)
+
+
+def rollout_profile(backend: str, n: int, steps: int = 100, top: int = 12) -> list[dict]:
+    """Where one control step of the closed loop spends its time: JAX's profiler trace of one
+    rollout of `steps` control periods over n thesis members. The first row sums it up: wall
+    time per step, device time per step (GPU kernels and copies, or CPU thunks summed over
+    threads), kernels launched per step, and XLA's flops and bytes per member of one step
+    compiled alone (with the bandwidth those bytes would need at the measured device time). The
+    other rows split the device time by (named scope, kind of op)."""
+    batch = thesis_members(n, steps * 1e-3, backend)
+    args = (sim.inputs_for(batch), batch)  # the program `sim.simulate_batch` runs
+    compiled = sim.run_batch_jit.lower(*args, False).compile()
+    ops = hlo_ops(compiled.as_text())
+    _, wall, _ = timed(compiled, *args, repeats=1)
+    events, pids = profile_trace(compiled, args, repeats=1, warm=True)  # `timed` ran it
+    dev = device_events(events, pids, ops)
+    if not dev:
+        raise RuntimeError(f"rollout_profile: no device work of the {backend} rollout in the trace")
+    total, count = by_scope(dev, ops)
+    n_steps = batch.n_steps
+    dev_us = sum(us for _, us in dev) / n_steps
+    flops, nbytes = step_cost(backend, n)
+    rows = [
+        dict(
+            part="rollout profile",
+            backend=backend,
+            batch=n,
+            steps=n_steps,
+            scope="(one control step)",
+            op="all",
+            kernels_per_step=len(dev) / n_steps,
+            wall_us_per_step=wall * 1e6 / n_steps,
+            device_us_per_step=dev_us,
+            share=1.0,
+            step_flops_per_member=flops,
+            step_bytes_per_member=nbytes,
+            GB_per_s_needed=None if nbytes is None else nbytes * n / (dev_us * 1e3),
+        )
+    ]
+    for (scope, kind), us in top_rows(total, count, top):
+        rows.append(
+            dict(
+                part="rollout profile",
+                backend=backend,
+                batch=n,
+                steps=n_steps,
+                scope=scope,
+                op=kind,
+                kernels_per_step=count[(scope, kind)] / n_steps,
+                device_us_per_step=us / n_steps,
+                share=us / sum(total.values()),
+            )
+        )
+    return rows

@@ -1,0 +1,309 @@
+"""The closed loop of `rcm_jax.loop.sim.control_step` written again without JAX: the CPU
+reference of `rcm-jax bench` (part "reference") and an independent check of the rollout.
+
+MuJoCo C physics (`mj_step1` / `mj_step2`, semi-implicit Euler, the force through `xfrc_applied`
+on link 7 as the mjx backend applies it), the nominal dynamics B(q) and n(q, qd) from MuJoCo on
+the same MJCF (its physically consistent inertias reproduce the table's joint-space dynamics to
+~1e-13, see tests/test_mjcf.py), `Bdot qd` by a central difference of B along qd (float64,
+~1e-10 relative), and NumPy for the RCM law (weighted damped pseudo-inverse, clamp, Kahan-
+compensated integration of [q_d; lambda] with lambda clipped to [0, 1]), the computed-torque
+controller, the momentum observer and `f_hat = pinv(J_c^T) r`. Members are vectorised in NumPy
+within a process; `rcm_jax.apps.bench.reference.run` runs chunks of members in parallel
+processes (NumPy's small-array work holds the GIL). The inputs are those of
+`rcm_jax.apps.bench.reference.spec.member_specs`: the bench scenario, not every feature.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import mujoco
+import numpy as np
+
+from rcm_jax.apps.bench.reference.data import mjcf_model
+from rcm_jax.core.observer import FORCE_DAMPING_EPS
+
+FD_STEP = 1e-5  # rad: step |h qd|_inf of the central difference of B(q) along qd
+EPS64 = float(np.finfo(np.float64).eps)
+
+
+class ReferenceArm:
+    """Constants of the MJCF arm and scratch MjData for the nominal model (one per process)."""
+
+    def __init__(self):
+        m = copy.copy(mjcf_model())  # own copy: the loop sets its timestep
+        if np.any(m.dof_damping != 0):
+            raise ValueError(
+                "rcm_jax.apps.bench.reference assumes the MJCF's zero joint damping "
+                f"(viscous friction); got dof_damping {m.dof_damping}"
+            )
+        self.m = m
+        self.kin = mujoco.MjData(m)  # controller FK at q_d
+        self.nom = mujoco.MjData(m)  # nominal dynamics at the measurement
+        self.fd = mujoco.MjData(m)  # central difference of B along qd
+        mujoco.mj_kinematics(m, self.kin)
+        base = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "base")
+        self.R = self.kin.xmat[base].reshape(3, 3).copy()  # T_world_base
+        self.t = self.kin.xpos[base].copy()
+        self.body7 = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "link7")
+        self.s6 = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "p6")
+        self.s7 = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool_tip")
+        self.L = float(m.site_pos[self.s7][2])  # |P7 - P6| = tool_offset
+        self.q_min = m.jnt_range[:, 0].copy()
+        self.q_max = m.jnt_range[:, 1].copy()
+        self._fd = None
+
+    def tool_jacobians(self, d, q, p6, p7, J6, J7):
+        """World P6, P7 (b, 3) and their linear Jacobians (b, 3, 7) at q (b, 7), in place."""
+        m = self.m
+        for i in range(q.shape[0]):
+            d.qpos[:] = q[i]
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_jacSite(m, d, J6[i], None, self.s6)
+            mujoco.mj_jacSite(m, d, J7[i], None, self.s7)
+            p6[i] = d.site_xpos[self.s6]
+            p7[i] = d.site_xpos[self.s7]
+
+    def nominal(self, q, qd, B, n, bdq, J6, J7):
+        """B(q) (b, 7, 7), n = rnea(q, qd, 0) (b, 7), Bdot qd (b, 7) and the world Jacobians of
+        P6 and P7 (b, 3, 7) of the nominal model at (q, qd) (b, 7), in place.
+
+        `Bdot qd` is the central difference `(B(q + h qd) - B(q - h qd)) qd / (2 h)` with
+        `h |qd|_inf = FD_STEP`: truncation and round-off both ~1e-11 relative in float64.
+        """
+        kinematics, com_pos, crb = mujoco.mj_kinematics, mujoco.mj_comPos, mujoco.mj_crb
+        full_m, jac_site = mujoco.mj_fullM, mujoco.mj_jacSite
+        m, d, fd, s6, s7 = self.m, self.nom, self.fd, self.s6, self.s7
+        b = q.shape[0]
+        speed = np.abs(qd).max(axis=1)
+        moving = speed > 0
+        h = np.where(moving, FD_STEP / np.where(moving, speed, 1.0), 0.0)
+        q_plus = q + h[:, None] * qd
+        q_minus = q - h[:, None] * qd
+        Bp, Bm = self._fd_buffers(b)
+        for i in range(b):
+            d.qpos[:] = q[i]
+            d.qvel[:] = qd[i]
+            kinematics(m, d)
+            com_pos(m, d)
+            crb(m, d)
+            full_m(m, d, B[i])
+            mujoco.mj_comVel(m, d)
+            mujoco.mj_rne(m, d, 0, n[i])  # c + g (no friction: dof_damping is zero)
+            jac_site(m, d, J6[i], None, s6)
+            jac_site(m, d, J7[i], None, s7)
+            if moving[i]:
+                for qq, out in ((q_plus[i], Bp[i]), (q_minus[i], Bm[i])):
+                    fd.qpos[:] = qq
+                    kinematics(m, fd)
+                    com_pos(m, fd)
+                    crb(m, fd)
+                    full_m(m, fd, out)
+        bdq[:] = np.einsum("bij,bj->bi", Bp - Bm, qd) / np.where(moving, 2 * h, 1.0)[:, None]
+        bdq[~moving] = 0.0
+
+    def _fd_buffers(self, b):
+        if self._fd is None or self._fd[0].shape[0] != b:
+            self._fd = (np.zeros((b, 7, 7)), np.zeros((b, 7, 7)))
+        return self._fd
+
+
+def _smoothstep(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def rcm_law(p6, p7, J6, J7, q, lam, p_trocar, lambda_d, gamma_d, psi_d, L, q_min, q_max, g, opt):
+    """`rcm_jax.core.rcm.rcm_control` in NumPy for b members, base frame: returns xdot (b, 8).
+
+    p6, p7 (b, 3) m; J6, J7 (b, 3, 7); q (b, 7) rad; lam, lambda_d, gamma_d, psi_d (b,);
+    p_trocar (b, 3) m; L () m tool offset; q_min, q_max (7,) rad; g dict of the gains by
+    `RCMGains` field name (K_rcm, K_t (b, 3); K_lambda, K_range, damping, clamp, lambda_margin
+    (b,)); opt dict (extended, pinv, weight_lambda).
+    """
+    b = q.shape[0]
+    lam_ = lam[:, None]
+    p_rcm = p6 + lam_ * (p7 - p6)
+    J_rcm = np.concatenate([J6 + lam_[:, :, None] * (J7 - J6), (p7 - p6)[:, :, None]], axis=2)
+    e_rcm = p_trocar - p_rcm
+    cg = np.cos(gamma_d)
+    direction = np.stack([cg * np.cos(psi_d), cg * np.sin(psi_d), np.sin(gamma_d)], axis=1)
+    e_t = p_trocar + (lambda_d * L)[:, None] * direction - p6
+    if opt["extended"]:
+        J_t = np.concatenate([J6, np.zeros((b, 3, 1))], axis=2)
+        J = np.concatenate([J_t, J_rcm], axis=1)  # (b, 6, 8)
+        Ke = np.concatenate([g["K_t"] * e_t, g["K_rcm"] * e_rcm], axis=1)
+    else:
+        J = J_rcm
+        Ke = g["K_rcm"] * e_rcm
+    m = J.shape[1]
+    weights = None
+    if opt["weight_lambda"]:
+        margin = g["lambda_margin"]
+        w_lam = _smoothstep(lam / margin) * _smoothstep((1.0 - lam) / margin)
+        weights = np.concatenate([np.ones((b, 7)), w_lam[:, None]], axis=1)
+    if opt["pinv"] == "dls":
+        JW = J if weights is None else J * weights[:, None, :]
+        A = JW @ np.swapaxes(J, 1, 2) + (g["damping"] ** 2)[:, None, None] * np.eye(m)
+        Jp = np.swapaxes(np.linalg.solve(A, JW), 1, 2)  # (b, 8, m)
+    else:
+        rtol = 10.0 * max(J.shape[1:]) * EPS64  # jnp.linalg.pinv's default
+        if weights is None:
+            Jp = np.linalg.pinv(J, rcond=rtol)
+        else:
+            s = np.sqrt(np.maximum(weights, 0.0))
+            Jp = s[:, :, None] * np.linalg.pinv(J * s[:, None, :], rcond=rtol)
+    span = q_max - q_min
+    grad_range = (q - 0.5 * (q_max + q_min)) / (7 * span**2)
+    w = np.concatenate(
+        [-g["K_range"][:, None] * grad_range, (g["K_lambda"] * (lambda_d - lam))[:, None]], axis=1
+    )
+    Jw = np.einsum("bij,bj->bi", J, w)
+    xdot = np.einsum("bij,bj->bi", Jp, Ke - Jw) + w
+    clamp = g["clamp"][:, None]
+    return np.clip(xdot, -clamp, clamp)
+
+
+def force_at(force: dict, t: float) -> np.ndarray:
+    """`rcm_jax.core.profiles.force_at` for every member: (b, 3) N world.
+
+    force: the `ForceProfile` leaves by field name (constant, square_amp, sine_amp, sine2_amp,
+    ramp_rate (b, 3); square_hz, sine_hz, sine2_hz, ramp_duration, t_on (b,))."""
+    s = t - force["t_on"]
+    two_pi = 2.0 * np.pi
+    f = (
+        force["constant"]
+        + force["square_amp"] * np.sign(np.sin(two_pi * force["square_hz"] * s))[:, None]
+        + force["sine_amp"] * np.sin(two_pi * force["sine_hz"] * s)[:, None]
+        + force["sine2_amp"] * np.sin(two_pi * force["sine2_hz"] * s)[:, None]
+        + force["ramp_rate"] * np.clip(s, 0.0, force["ramp_duration"])[:, None]
+    )
+    return np.where((s >= 0.0)[:, None], f, 0.0)
+
+
+def _subtree(spec: dict, name: str) -> dict:
+    """The leaves of `spec` under `name.` by field name: {"K_rcm": ...} of "gains"."""
+    prefix = name + "."
+    return {k.removeprefix(prefix): v for k, v in spec.items() if k.startswith(prefix)}
+
+
+def rollout_members(spec: dict, static: dict, n_steps: int) -> dict:
+    """The closed loop for the members of `spec` (`spec.member_specs`), in this process:
+    the logged trajectory as `rcm_jax.apps.bench.reference.run.reference_rollout` returns it."""
+    arm = ReferenceArm()
+    m = arm.m
+    dt, ns, le = static["dt"], static["n_substeps"], static["log_every"]
+    m.opt.timestep = dt / ns
+    b = spec["q0"].shape[0]
+    R, tw, L, body7 = arm.R, arm.t, arm.L, arm.body7
+    sims = [mujoco.MjData(m) for _ in range(b)]
+    for i, d in enumerate(sims):
+        d.qpos[:] = spec["q0"][i]
+        d.qvel[:] = 0.0
+    gains = _subtree(spec, "gains")
+    force = _subtree(spec, "force")
+    opt = {k: static[k] for k in ("extended", "pinv", "weight_lambda")}
+    p_trocar = (spec["trocar_world"] - tw) @ R  # base frame, R^T (p - t)
+    psi_w = spec["psi_d_world"]
+    d_psi = np.stack([np.cos(psi_w), np.sin(psi_w), np.zeros_like(psi_w)], 1) @ R  # R^T d
+    psi_b = np.arctan2(d_psi[:, 1], d_psi[:, 0])
+    times, values = spec["schedule_times"], spec["schedule_values"]
+    K_P, K_D, K_0 = spec["K_P"], spec["K_D"], spec["K_0"]
+    # state
+    q = spec["q0"].copy()
+    qd = np.zeros((b, 7))
+    q_d = q.copy()
+    lam = spec["lambda0"].copy()
+    x_comp = np.zeros((b, 8))
+    p_hat = np.zeros((b, 7))  # B(q0) qd0 with qd0 = 0
+    # scratch
+    p6, p7 = np.zeros((b, 3)), np.zeros((b, 3))
+    J6, J7 = np.zeros((b, 3, 7)), np.zeros((b, 3, 7))
+    J6m, J7m = np.zeros((b, 3, 7)), np.zeros((b, 3, 7))
+    B, n, bdq = np.zeros((b, 7, 7)), np.zeros((b, 7)), np.zeros((b, 7))
+    x7, R7, c7 = np.zeros((b, 3)), np.zeros((b, 3, 3)), np.zeros((b, 3))
+    n_log = -(-n_steps // le)
+    out = {
+        "t": np.zeros(n_log),
+        "q": np.zeros((b, n_log, 7)),
+        "qd": np.zeros((b, n_log, 7)),
+        "lam": np.zeros((b, n_log)),
+        "f_ext": np.zeros((b, n_log, 3)),
+        "f_hat": np.zeros((b, n_log, 3)),
+        "residual": np.zeros((b, n_log, 7)),
+        "tau_cmd": np.zeros((b, n_log, 7)),
+    }
+    rows = np.arange(b)
+    for k in range(n_steps):
+        t = k * dt
+        # --- RCM control law on the reference chain (base frame)
+        j = np.clip((times <= t).sum(axis=1) - 1, 0, times.shape[1] - 1)
+        lambda_d = values[rows, j]
+        arm.tool_jacobians(arm.kin, q_d, p6, p7, J6, J7)
+        xdot = rcm_law(
+            (p6 - tw) @ R,
+            (p7 - tw) @ R,
+            R.T @ J6,
+            R.T @ J7,
+            q_d,
+            lam,
+            p_trocar,
+            lambda_d,
+            spec["gamma_d"],
+            psi_b,
+            L,
+            arm.q_min,
+            arm.q_max,
+            gains,
+            opt,
+        )
+        x = np.concatenate([q_d, lam[:, None]], axis=1)
+        y = dt * xdot - x_comp
+        x_new = x + y
+        x_comp = (x_new - x) - y
+        q_d_new, lam_new = x_new[:, :7], np.clip(x_new[:, 7], 0.0, 1.0)
+        # --- computed-torque joint controller on the nominal model (measurement = true state)
+        arm.nominal(q, qd, B, n, bdq, J6m, J7m)
+        u = K_P * (q_d_new - q) + K_D * (xdot[:, :7] - qd)
+        tau = np.einsum("bij,bj->bi", B, u) + n
+        # --- external force at the RCM point (lambda of the period's start) and physics
+        f = force_at(force, t)
+        lz = lam * L  # the point in DH frame 7: (0, 0, lam L)
+        for _ in range(ns):
+            for i, d in enumerate(sims):
+                mujoco.mj_step1(m, d)
+                x7[i] = d.xpos[body7]
+                R7[i] = d.xmat[body7].reshape(3, 3)
+                c7[i] = d.xipos[body7]
+            p_app = x7 + R7[:, :, 2] * lz[:, None]
+            moment = np.cross(p_app - c7, f)
+            for i, d in enumerate(sims):
+                d.ctrl[:] = tau[i]
+                d.xfrc_applied[body7, :3] = f[i]
+                d.xfrc_applied[body7, 3:] = moment[i]
+                mujoco.mj_step2(m, d)
+        # --- momentum observer and force estimate (world frame, eq. 5.7)
+        r = K_0 * (np.einsum("bij,bj->bi", B, qd) - p_hat)
+        p_hat = p_hat + dt * (tau - (n - bdq) + r)
+        J_c = J6m + lam[:, None, None] * (J7m - J6m)
+        A = J_c @ np.swapaxes(J_c, 1, 2)
+        mu2 = FORCE_DAMPING_EPS * EPS64 * np.trace(A, axis1=1, axis2=2) / 3
+        f_hat = np.linalg.solve(
+            A + mu2[:, None, None] * np.eye(3), np.einsum("bij,bj->bi", J_c, r)[:, :, None]
+        )[:, :, 0]
+        if k % le == 0:
+            s = k // le
+            out["t"][s] = t
+            out["q"][:, s] = q
+            out["qd"][:, s] = qd
+            out["lam"][:, s] = lam
+            out["f_ext"][:, s] = f
+            out["f_hat"][:, s] = f_hat
+            out["residual"][:, s] = r
+            out["tau_cmd"][:, s] = tau
+        # --- advance
+        q = np.stack([d.qpos for d in sims])
+        qd = np.stack([d.qvel for d in sims])
+        q_d, lam = q_d_new, lam_new
+    return out

@@ -1,0 +1,151 @@
+"""The report of `rcm-jax bench`: the device line, markdown tables of the rows, and the
+issue's targets, each checked against the rows measured in the same run."""
+
+from __future__ import annotations
+
+import platform
+
+import jax
+
+from rcm_jax.apps.bench.host import cpu_count
+
+
+def device_line() -> str:
+    """The devices, host and JAX version the rows were measured on, in one line."""
+    d = jax.devices()[0]
+    return (
+        f"{len(jax.devices())} x {d.device_kind} ({jax.default_backend()}), host "
+        f"{platform.machine()} with {cpu_count()} CPU cores, JAX {jax.__version__}"
+    )
+
+
+def format_table(rows: list[dict]) -> list[str]:
+    """A markdown table of `rows` (the union of their keys, in order of first appearance;
+    floats to 4 significant digits, None as '-')."""
+    if not rows:
+        return []
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+
+    def fmt(v):
+        if v is None:
+            return "-"
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return str(v)
+
+    return [
+        "| " + " | ".join(keys) + " |",
+        "|" + "---|" * len(keys),
+        *("| " + " | ".join(fmt(r.get(k)) for k in keys) + " |" for r in rows),
+    ]
+
+
+def targets(sections: dict) -> list[str]:
+    """The issue's targets, each checked against the rows measured in this run (or 'not
+    measured in this run')."""
+    out = []
+    gpu = jax.default_backend() == "gpu"
+    kern = sections.get("kernels", [])
+    for kernel in ("rnea", "mass_matrix"):
+        for n in sorted({r["batch"] for r in kern}):
+            ours = [
+                r
+                for r in kern
+                if r["kernel"] == kernel
+                and r["batch"] == n
+                and r["impl"].startswith("rcm_jax")
+                and r["dtype"] == "float64"
+            ]
+            refs = [
+                r
+                for r in kern
+                if r["kernel"] == kernel and r["batch"] == n and r["impl"].startswith("Pinocchio")
+            ]
+            if ours and refs:
+                a = max(ours, key=lambda r: r["calls_per_s"])
+                b = max(refs, key=lambda r: r["calls_per_s"])
+                ratio = a["calls_per_s"] / b["calls_per_s"]
+                verdict = "met" if ratio >= 1 else "MISSED"
+                line = (
+                    f"- {kernel}, batch {n}, float64: {a['impl']} {a['calls_per_s']:.3g}/s vs "
+                    f"{b['impl']} ({b['threads']} threads) {b['calls_per_s']:.3g}/s: "
+                    f"ratio {ratio:.2f} (target >= 1 on the CPU: {verdict if not gpu else 'n/a'})"
+                )
+                if a.get("flops_per_call") and a.get("GFLOP_per_s"):
+                    line += (
+                        f"; XLA counts {a['flops_per_call']:.0f} flops a call, run at "
+                        f"{a['GFLOP_per_s']:.2g} GFLOP/s"
+                    )
+                out.append(line)
+    roll = sections.get("rollout", [])
+    ref = sections.get("reference", [])
+    best_ref = max(ref, key=lambda r: r["env_steps_per_s"]) if ref else None
+    for backend, goal in (("mjx", 1e7), ("model", 1e8)):
+        big = [r for r in roll if r["backend"] == backend and r["batch"] >= 16384]
+        if big:
+            r = max(big, key=lambda r: r["env_steps_per_s"])
+            line = (
+                f"- {backend} closed loop, batch {r['batch']}: {r['env_steps_per_s']:.3g} "
+                f"env-steps/s (GPU target {goal:.0e}: "
+                f"{'met' if r['env_steps_per_s'] >= goal else 'MISSED'})"
+            )
+            if best_ref:
+                ratio = r["env_steps_per_s"] / best_ref["env_steps_per_s"]
+                line += (
+                    f"; {ratio:.3g} x the CPU reference ({best_ref['env_steps_per_s']:.3g}/s on "
+                    f"{best_ref['threads']} processes; target >= 50: "
+                    f"{'met' if ratio >= 50 else 'MISSED'})"
+                )
+            out.append(line)
+        elif roll:
+            out.append(f"- {backend} closed loop at batch >= 16384: not measured in this run")
+    for g in sections.get("grad", []):
+        fwd = [r for r in roll if r["backend"] == g["backend"] and r["batch"] == g["batch"]]
+        line = (
+            f"- gradient, {g['backend']}, batch {g['batch']}, {g['steps']} steps "
+            f"(remat {g['remat']}): {g['env_steps_per_s']:.3g} env-steps/s"
+        )
+        if fwd:
+            ratio = g["env_steps_per_s"] / fwd[0]["env_steps_per_s"]
+            line += (
+                f", {ratio:.2f} x forward (target >= 0.25: {'met' if ratio >= 0.25 else 'MISSED'})"
+            )
+        if g.get("program_GB") is not None:
+            line += f"; XLA buffers {g['program_GB']:.3g} GB"
+        if g.get("device_peak_GB") is not None:
+            line += f", device peak {g['device_peak_GB']:.3g} GB"
+        if g["steps"] >= 10000 and g["batch"] >= 1024:
+            mem = g.get("device_peak_GB") or g.get("program_GB")
+            if mem is not None:
+                line += f" (10 s x 1024 in 16 GB: {'met' if mem <= 16 else 'MISSED'})"
+        out.append(line)
+    for g in sections.get("memory", []):
+        if g.get("program_GB") is not None:
+            ok = g["program_GB"] <= 16
+            out.append(
+                f"- gradient memory, {g['backend']}, batch {g['batch']}, {g['steps']} steps "
+                f"(remat {g['remat']}): XLA buffers {g['program_GB']:.3g} GB on "
+                f"{jax.default_backend()} (target: 10 s x 1024 in 16 GB: "
+                f"{'met' if ok or g['steps'] < 10000 else 'MISSED'})"
+            )
+    for c in sections.get("compile", []):
+        out.append(
+            f"- time to first result, {c['rollout']}: {c['first_result_s']:.3g} s "
+            f"(CPU target < 30 s: {'met' if c['first_result_s'] < 30 else 'MISSED'})"
+        )
+    steps = sections.get("step cost", [])
+    for backend in dict.fromkeys(r["backend"] for r in steps):
+        rows = [r for r in steps if r["backend"] == backend]
+        if len(rows) >= 2:
+            old, new = rows[0], rows[-1]
+            out.append(
+                f"- one control step, {backend}, per member: as traced "
+                f"{old['traced_flops_per_member']:.4g} -> {new['traced_flops_per_member']:.4g} "
+                f"flops ({new['traced_flops_per_member'] / old['traced_flops_per_member']:.2f}x), "
+                f"{old['traced_bytes_per_member']:.4g} -> {new['traced_bytes_per_member']:.4g} "
+                f"bytes; as compiled {old['compiled_flops_per_member']:.4g} -> "
+                f"{new['compiled_flops_per_member']:.4g} flops, "
+                f"{old['compiled_bytes_per_member']:.4g} -> "
+                f"{new['compiled_bytes_per_member']:.4g} bytes ({old['code']} -> {new['code']})"
+            )
+    return out or ["- no targets apply to the parts run"]

@@ -1,0 +1,83 @@
+"""The closed-loop rows of `rcm-jax bench`: forward rollouts of the bench scenario (part
+"rollout") and value-and-gradient of the tuning loss through them (parts "grad", "memory"),
+in env-steps/s (one member advanced by one control period).
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import numpy as np
+
+from rcm_jax.apps.bench.members import thesis_members
+from rcm_jax.apps.bench.timing import timed
+from rcm_jax.apps.bench.xla_program import device_peak_bytes, program_bytes
+from rcm_jax.apps.tuning import loss as tune
+from rcm_jax.core.params import lwr4plus
+from rcm_jax.loop import sim
+
+
+def rollout_throughput(backend: str, n: int, duration: float, repeats: int = 3) -> dict:
+    """`sim.simulate_batch` of n bench members for `duration` s: compile s (first call less a
+    run), run s (median) and env-steps/s."""
+    batch = thesis_members(n, duration, backend)
+    first, run, traj = timed(sim.simulate_batch, batch, repeats=repeats)
+    steps = batch.n_steps
+    return dict(
+        part="rollout",
+        backend=backend,
+        batch=n,
+        steps=steps,
+        dtype=str(batch.K_0.dtype),
+        compile_s=first - run,
+        run_s=run,
+        env_steps_per_s=n * steps / run,
+        diverged=int(np.sum(np.asarray(traj.diverged[:, -1]))),
+    )
+
+
+def gradient_throughput(
+    backend: str,
+    n: int,
+    duration: float,
+    repeats: int = 2,
+    remat: str = "step",
+    run: bool = True,
+) -> dict:
+    """value_and_grad of the default tuning loss over n thesis members (K_rcm, K_t, K_0).
+
+    With run=False the program is only compiled: its memory is XLA's buffer assignment
+    (arguments + outputs + temporaries), exact for this backend without running it."""
+    batch = thesis_members(n, duration, backend)
+    loss = tune.make_loss(lwr4plus(), tune.LossWeights(), batch, remat=remat)
+    theta = tune.init(jax.tree_util.tree_map(lambda x: x[0], batch), ("K_rcm", "K_t", "K_0"))
+    t0 = time.perf_counter()
+    compiled = jax.jit(jax.value_and_grad(loss, has_aux=True)).lower(theta, batch).compile()
+    compile_s = time.perf_counter() - t0
+    program = program_bytes(compiled)
+    row = dict(
+        part="grad" if run else "memory",
+        backend=backend,
+        batch=n,
+        steps=batch.n_steps,
+        dtype=str(batch.K_0.dtype),
+        remat=remat,
+        compile_s=compile_s,
+    )
+    program_GB = None if program is None else program / 1e9
+    if not run:
+        return dict(row, program_GB=program_GB)
+    _, run_s, ((value, _), grad) = timed(compiled, theta, batch, repeats=repeats)
+    finite = bool(np.isfinite(float(value))) and all(
+        bool(np.all(np.isfinite(np.asarray(g)))) for g in grad.values()
+    )
+    peak = device_peak_bytes()
+    return dict(
+        row,
+        run_s=run_s,
+        env_steps_per_s=n * batch.n_steps / run_s,
+        program_GB=program_GB,
+        device_peak_GB=None if peak is None else peak / 1e9,
+        finite=finite,
+    )

@@ -1,0 +1,136 @@
+"""XLA's cost analysis of one closed-loop control step, of this checkout and of an older revision.
+
+The program is the one `rollout_profile` times: one control step of the thesis members, vmapped
+over the batch, each backend. Two counts per member-step: of the program as traced (the StableHLO
+that JAX hands to XLA: what the Python code asks for) and as compiled (after XLA's passes, among
+them common-subexpression elimination, which merges identical computations of one input). The
+older revision (`--baseline-rev REV`, a git revision of this checkout) is measured by the same
+code in a fresh interpreter on a `git archive` of its `rcm_jax/` and `mjcf/`, so both rows come
+from one run on one host, with the same XLA flags.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tarfile
+import tempfile
+from pathlib import Path
+
+# Runs in a fresh interpreter, for this checkout or an older tree on PYTHONPATH. It knows the
+# layered package and the flat one that preceded it (rcm_jax 0.1: `rcm_jax.sim`,
+# `rcm_jax.bench`, which set XLA's CPU flags when imported and named its rollout inputs
+# `sim._inputs`).
+_SNIPPET = r"""
+import json, sys
+n, backends = int(sys.argv[1]), sys.argv[2].split(",")
+try:
+    from rcm_jax.apps.runtime import configure_xla_cpu
+except ImportError:
+    pass
+else:
+    configure_xla_cpu()
+import jax
+import rcm_jax
+try:
+    from rcm_jax.apps.bench.members import thesis_members
+    from rcm_jax.loop import sim
+    inputs_for = sim.inputs_for
+except ImportError:
+    from rcm_jax import sim
+    from rcm_jax.bench import thesis_members
+    inputs_for = lambda batch: sim._inputs(batch, None)
+def cost(program):
+    c = program.cost_analysis()
+    c = c[0] if isinstance(c, list) else c
+    return float(c["flops"]) / n, float(c["bytes accessed"]) / n
+rows = []
+for backend in backends:
+    batch = thesis_members(n, 0.01, backend)
+    inputs = inputs_for(batch)
+    def init(sc):
+        return sim.init_state(sim.models_for(*inputs, sc), sc)
+    def step(sc, s):
+        return sim.control_step(sim.models_for(*inputs, sc), sc, s)
+    lowered = jax.jit(jax.vmap(step)).lower(batch, jax.jit(jax.vmap(init))(batch))
+    traced, compiled = cost(lowered), cost(lowered.compile())
+    rows.append(dict(backend=backend, traced=traced, compiled=compiled,
+                     sines=lowered.as_text().count("stablehlo.sine")))
+print("RESULT " + json.dumps(dict(version=getattr(rcm_jax, "__version__", "?"), rows=rows)))
+"""
+
+
+def _source_tree(rev: str, dest: Path) -> Path:
+    """`rcm_jax/` and `mjcf/` of git revision `rev` of the checkout this package runs from."""
+    root = Path(__file__).resolve().parents[3]
+    try:
+        tar = subprocess.run(
+            ["git", "archive", "--format=tar", rev, "rcm_jax", "mjcf"],
+            cwd=root,
+            capture_output=True,
+            check=True,
+            timeout=60,
+        ).stdout
+    except (OSError, subprocess.SubprocessError) as err:
+        detail = getattr(err, "stderr", b"") or b""
+        raise ValueError(
+            f"--baseline-rev {rev}: not a revision of a git checkout at {root.name}/ "
+            f"({detail.decode(errors='replace').strip() or err})"
+        ) from err
+    with tempfile.TemporaryFile() as fh:
+        fh.write(tar)
+        fh.seek(0)
+        with tarfile.open(fileobj=fh) as archive:
+            archive.extractall(dest, filter="data")
+    return dest
+
+
+def _measure(n: int, backends: list[str], pythonpath: str | None) -> dict:
+    env = dict(os.environ)
+    if pythonpath is not None:
+        env["PYTHONPATH"] = os.pathsep.join([pythonpath, env.get("PYTHONPATH", "")]).rstrip(
+            os.pathsep
+        )
+    proc = subprocess.run(
+        [sys.executable, "-c", _SNIPPET, str(n), ",".join(backends)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tempfile.gettempdir(),  # not the checkout: its rcm_jax/ must not shadow the tree's
+    )
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    if proc.returncode or not lines:
+        raise RuntimeError(f"step cost: the measurement failed:\n{proc.stderr[-2000:]}")
+    return json.loads(lines[-1][len("RESULT ") :])
+
+
+def step_cost(backends: list[str], n: int, baseline_rev: str | None = None) -> list[dict]:
+    """Rows of XLA's flops and bytes accessed per member of one control step (vmapped over n
+    thesis members), as traced and as compiled, for this checkout and, with `baseline_rev`, for
+    that git revision; `traced_sine_ops` counts the sine ops of the traced program (the DH
+    chain's 14 per evaluation, its forward-mode tangent's 7, the force profile's, the angles')."""
+    runs = []
+    if baseline_rev:
+        with tempfile.TemporaryDirectory() as tmp:
+            tree = _source_tree(baseline_rev, Path(tmp))
+            runs.append((f"rev {baseline_rev}", _measure(n, backends, str(tree))))
+    runs.append(("this checkout", _measure(n, backends, None)))
+    rows = []
+    for code, result in runs:
+        for r in result["rows"]:
+            rows.append(
+                dict(
+                    part="step cost",
+                    code=f"{code} (rcm_jax {result['version']})",
+                    backend=r["backend"],
+                    batch=n,
+                    traced_flops_per_member=r["traced"][0],
+                    traced_bytes_per_member=r["traced"][1],
+                    compiled_flops_per_member=r["compiled"][0],
+                    compiled_bytes_per_member=r["compiled"][1],
+                    traced_sine_ops=r["sines"],
+                )
+            )
+    return rows

@@ -1,0 +1,97 @@
+"""What XLA says about a compiled program: its cost analysis (flops, bytes accessed), its buffer
+assignment, the device's peak memory, and the table of its HLO instructions with the kind of
+work and the named scope of each (read by the profiler-trace rows, `rcm_jax.apps.bench.trace`).
+"""
+
+from __future__ import annotations
+
+import re
+
+import jax
+
+
+def cost(program, key: str) -> float | None:
+    """`key` ("flops", "bytes accessed") of a lowered or compiled program's XLA cost analysis;
+    None where not reported."""
+    try:
+        analysis = program.cost_analysis()
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return None
+    if isinstance(analysis, list):
+        analysis = analysis[0] if analysis else None
+    return None if not analysis or key not in analysis else float(analysis[key])
+
+
+def program_bytes(compiled) -> int | None:
+    """Bytes XLA assigned to the program: arguments + outputs + temporaries (no aliasing)."""
+    try:
+        ma = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return None
+    if ma is None:
+        return None
+    return int(
+        ma.argument_size_in_bytes
+        + ma.output_size_in_bytes
+        + ma.temp_size_in_bytes
+        - ma.alias_size_in_bytes
+    )
+
+
+def device_peak_bytes() -> int | None:
+    """The first device's peak bytes in use so far (None where the device does not report it,
+    as the CPU)."""
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
+_HLO_LINE = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = .*? ([a-z][\w\-]*)\(")
+
+
+def hlo_ops(hlo_text: str) -> dict[str, tuple[str, str]]:
+    """{instruction name: (opcode, op_name metadata)} of a compiled module's text."""
+    ops = {}
+    for line in hlo_text.splitlines():
+        m = _HLO_LINE.match(line)
+        if m:
+            name, opcode = m.group(1), m.group(2)
+            meta = re.search(r'op_name="([^"]*)"', line)
+            ops[name] = (opcode, meta.group(1) if meta else "")
+    return ops
+
+
+def op_class(name: str, opcode: str) -> str:
+    """An instruction's kind of work, from its HLO opcode and (for fusions) the name XLA gave
+    it."""
+    if opcode == "dot" or name.startswith("dot"):
+        return "dot_general"
+    if "concatenate" in name:
+        return "concatenate (stack)"
+    if opcode in ("copy", "transpose") or "copy" in name or "transpose" in name:
+        return "copy/transpose"
+    if "reduce" in name:
+        return "reduce"
+    if opcode == "fusion":
+        return "elementwise fusion"
+    return opcode
+
+
+# loop and remat wrappers; eval_jaxpr is the GPU's name for the scan body's inner jaxprs
+_WRAPPERS = (
+    "while",
+    "body",
+    "cond",
+    "closed_call",
+    "checkpoint",
+    "remat",
+    "rematted_computation",
+    "eval_jaxpr",
+)
+
+
+def scope_of(op_name: str) -> str:
+    """The named scopes of an op: 'jit(f)/vmap(rnea)/forward_kinematics/stack' -> 'rnea/
+    forward_kinematics' (transformations and loop wrappers dropped)."""
+    parts = op_name.split("/")[1:-1]
+    parts = [re.sub(r"^(vmap|jvp|transpose)\((.*)\)$", r"\2", x) for x in parts]
+    return "/".join(x for x in parts if x and x not in _WRAPPERS) or "-"
