@@ -219,13 +219,14 @@ def test_gpu_trace_keeps_the_stream_lines_only():
 
 def test_step_cost_counts_one_control_step_as_traced_and_compiled():
     """The step-cost rows come from XLA's cost analysis of the step program: flops and bytes
-    per member, as traced and as compiled, both of the size of a control step (XLA counts
-    3.3e4 flops for the thesis step on this CPU), and the traced program's sine ops."""
+    per member, as traced, compiled alone and compiled in a scan body, each of the size of a
+    control step (XLA counts 3.3e4 flops for the thesis step on this CPU), and the traced
+    program's sine ops."""
     from rcm_jax.apps.bench.step_cost import step_cost
 
     (row,) = step_cost(["model"], 2)
     assert row["code"].startswith("this checkout") and row["batch"] == 2
-    for key in ("traced", "compiled"):
+    for key in ("traced", "alone", "in_scan"):
         assert 1e4 < row[f"{key}_flops_per_member"] < 1e6, row
         assert 1e4 < row[f"{key}_bytes_per_member"] < 1e7, row
     assert row["traced_sine_ops"] > 0, row
@@ -236,3 +237,19 @@ def test_step_cost_names_a_revision_it_cannot_find():
 
     with pytest.raises(ValueError, match="--baseline-rev no-such-rev"):
         step_cost(["model"], 2, baseline_rev="no-such-rev")
+
+
+def test_step_cost_of_an_older_revision_is_measured_on_that_revision():
+    """`--baseline-rev` measures the older tree itself, never this checkout's modules found
+    through the editable install: 0.1's step (rev a1fa933, the flat layout before the one
+    kinematics pass) asks XLA for more work as traced than this checkout's."""
+    from rcm_jax.apps.bench.step_cost import step_cost
+
+    try:
+        old, new = step_cost(["model"], 2, baseline_rev="a1fa933")
+    except ValueError as err:  # a clone without that history (a shallow one)
+        pytest.skip(str(err))
+    assert old["code"] == "rev a1fa933 (rcm_jax 0.1.0)" and new["code"].startswith("this")
+    assert old["traced_sine_ops"] > new["traced_sine_ops"]
+    assert old["traced_flops_per_member"] > new["traced_flops_per_member"]
+    assert old["in_scan_flops_per_member"] > new["in_scan_flops_per_member"]

@@ -28,7 +28,7 @@ from rcm_jax.loop.scenario import make_scenario
 
 pytestmark = pytest.mark.float32
 
-Q_CONV = [-1.7549582, -2.0145941, 1.3951710, -1.1897038, -0.80003202, -1.1183525, 0.0]
+Q_CONV = list(rcm_jax.Q_CONV)
 DURATION = 5.0
 T_ON = 0.5
 DT = 1e-3

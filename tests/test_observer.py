@@ -30,7 +30,7 @@ from rcm_jax.core.observer import (
     observer_update,
 )
 
-Q_CONV = np.array([-1.7549582, -2.0145941, 1.3951710, -1.1897038, -0.80003202, -1.1183525, 0.0])
+Q_CONV = np.array(rcm_jax.Q_CONV)
 DT = 1e-3
 N_STEPS = 1500  # 1.5 s: force on at 0.2 s, then 13 observer time constants at K0 = 10
 T_ON = 0.2

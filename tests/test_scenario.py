@@ -13,10 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import rcm_jax
 from rcm_jax.core import profiles
 from rcm_jax.loop.scenario import Scenario, load_scenario, make_scenario, validate
 
-Q_CONV = [-1.7549582, -2.0145941, 1.3951710, -1.1897038, -0.80003202, -1.1183525, 0.0]
+Q_CONV = list(rcm_jax.Q_CONV)
 
 
 def test_defaults_equal_the_thesis_run():

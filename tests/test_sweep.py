@@ -21,13 +21,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import rcm_jax
 from rcm_jax.apps import sweep as sw
 from rcm_jax.apps.sweep import execute
 
 pytestmark = pytest.mark.float32  # the sweep runs in the default float32, like the CLI
 
 ROOT = Path(__file__).resolve().parents[1]
-Q_CONV = "[-1.7549582, -2.0145941, 1.395171, -1.1897038, -0.80003202, -1.1183525, 0.0]"
+Q_CONV = str(list(rcm_jax.Q_CONV))  # as a TOML array
 
 TINY = f"""
 [sweep]

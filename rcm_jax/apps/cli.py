@@ -244,6 +244,11 @@ def main(argv=None) -> int:
         default=None,
         help="step-cost: also measure this git revision of the checkout (e.g. a tag)",
     )
+    p.add_argument(
+        "--baseline-src",
+        default=None,
+        help="step-cost: also measure the rcm_jax/ in this folder (an older source tree)",
+    )
     p.add_argument("--repeats", type=int, default=3, help="timed calls per figure (median)")
     p.add_argument("--out", default=None, help="write the report here (markdown)")
     p.set_defaults(func=_cmd_bench)

@@ -138,14 +138,16 @@ def targets(sections: dict) -> list[str]:
         rows = [r for r in steps if r["backend"] == backend]
         if len(rows) >= 2:
             old, new = rows[0], rows[-1]
+            parts = []
+            for key, what in (("in_scan", "compiled in a scan body"), ("traced", "as traced")):
+                f0, f1 = old[f"{key}_flops_per_member"], new[f"{key}_flops_per_member"]
+                b0, b1 = old[f"{key}_bytes_per_member"], new[f"{key}_bytes_per_member"]
+                parts.append(
+                    f"{what} {f0:.4g} -> {f1:.4g} flops ({f1 / f0:.2f}x), "
+                    f"{b0:.4g} -> {b1:.4g} bytes ({b1 / b0:.2f}x)"
+                )
             out.append(
-                f"- one control step, {backend}, per member: as traced "
-                f"{old['traced_flops_per_member']:.4g} -> {new['traced_flops_per_member']:.4g} "
-                f"flops ({new['traced_flops_per_member'] / old['traced_flops_per_member']:.2f}x), "
-                f"{old['traced_bytes_per_member']:.4g} -> {new['traced_bytes_per_member']:.4g} "
-                f"bytes; as compiled {old['compiled_flops_per_member']:.4g} -> "
-                f"{new['compiled_flops_per_member']:.4g} flops, "
-                f"{old['compiled_bytes_per_member']:.4g} -> "
-                f"{new['compiled_bytes_per_member']:.4g} bytes ({old['code']} -> {new['code']})"
+                f"- one control step, {backend}, per member, {old['code']} -> {new['code']}: "
+                + "; ".join(parts)
             )
     return out or ["- no targets apply to the parts run"]

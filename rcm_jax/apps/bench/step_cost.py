@@ -1,11 +1,15 @@
 """XLA's cost analysis of one closed-loop control step, of this checkout and of an older revision.
 
 The program is the one `rollout_profile` times: one control step of the thesis members, vmapped
-over the batch, each backend. Two counts per member-step: of the program as traced (the StableHLO
-that JAX hands to XLA: what the Python code asks for) and as compiled (after XLA's passes, among
-them common-subexpression elimination, which merges identical computations of one input). The
-older revision (`--baseline-rev REV`, a git revision of this checkout) is measured by the same
-code in a fresh interpreter on a `git archive` of its `rcm_jax/` and `mjcf/`, so both rows come
+over the batch, each backend. Three counts per member-step: of the program as traced (the
+StableHLO that JAX hands to XLA: what the Python code asks for); as compiled on its own (after
+XLA's passes, among them common-subexpression elimination, which merges identical computations
+of one input: on the CPU it merged 0.1's repeated kinematics there); and as compiled in the body
+of a `lax.scan`, as a rollout runs it (XLA's cost analysis counts a loop body once), where the
+same passes left 0.1's repeated kinematics in place (measured: 159 dot ops against 106). The
+older revision (`--baseline-rev REV`, a git revision of this checkout, or `--baseline-src DIR`, a
+folder holding an older `rcm_jax/` and `mjcf/`, e.g. a `git archive` of them carried to a machine
+without the repository) is measured by the same code in a fresh interpreter, so both rows come
 from one run on one host, with the same XLA flags.
 """
 
@@ -25,23 +29,27 @@ from pathlib import Path
 # `sim._inputs`).
 _SNIPPET = r"""
 import json, sys
+import os
 n, backends = int(sys.argv[1]), sys.argv[2].split(",")
-try:
-    from rcm_jax.apps.runtime import configure_xla_cpu
-except ImportError:
-    pass
-else:
-    configure_xla_cpu()
-import jax
 import rcm_jax
-try:
+tree = os.path.dirname(os.path.abspath(rcm_jax.__file__))
+# the layout of the tree that was imported (a module missing from an older tree must not be
+# found elsewhere, e.g. through an editable install of this checkout)
+if os.path.isdir(os.path.join(tree, "loop")):
+    from rcm_jax.apps.runtime import configure_xla_cpu
+    configure_xla_cpu()  # 0.1 set the flags when imported
+import jax
+if os.path.isdir(os.path.join(tree, "loop")):
     from rcm_jax.apps.bench.members import thesis_members
     from rcm_jax.loop import sim
     inputs_for = sim.inputs_for
-except ImportError:
+else:
     from rcm_jax import sim
     from rcm_jax.bench import thesis_members
     inputs_for = lambda batch: sim._inputs(batch, None)
+for module in (sim, sys.modules[thesis_members.__module__]):
+    if not os.path.abspath(module.__file__).startswith(tree + os.sep):
+        raise SystemExit(f"{module.__name__} came from {module.__file__}, not from {tree}")
 def cost(program):
     c = program.cost_analysis()
     c = c[0] if isinstance(c, list) else c
@@ -54,11 +62,18 @@ for backend in backends:
         return sim.init_state(sim.models_for(*inputs, sc), sc)
     def step(sc, s):
         return sim.control_step(sim.models_for(*inputs, sc), sc, s)
-    lowered = jax.jit(jax.vmap(step)).lower(batch, jax.jit(jax.vmap(init))(batch))
-    traced, compiled = cost(lowered), cost(lowered.compile())
-    rows.append(dict(backend=backend, traced=traced, compiled=compiled,
-                     sines=lowered.as_text().count("stablehlo.sine")))
-print("RESULT " + json.dumps(dict(version=getattr(rcm_jax, "__version__", "?"), rows=rows)))
+    def in_scan(sc, s):  # the step as a rollout runs it: the body of a loop (2 trips)
+        def body(s, _):
+            s, row = step(sc, s)
+            return s, row
+        return jax.lax.scan(body, s, None, length=2)
+    state = jax.jit(jax.vmap(init))(batch)
+    lowered = jax.jit(jax.vmap(step)).lower(batch, state)
+    looped = jax.jit(jax.vmap(in_scan)).lower(batch, state).compile()
+    rows.append(dict(backend=backend, traced=cost(lowered), alone=cost(lowered.compile()),
+                     in_scan=cost(looped), sines=lowered.as_text().count("stablehlo.sine")))
+version = getattr(rcm_jax, "__version__", "?")
+print("RESULT " + json.dumps(dict(version=version, tree=tree, rows=rows)))
 """
 
 
@@ -87,7 +102,11 @@ def _source_tree(rev: str, dest: Path) -> Path:
     return dest
 
 
-def _measure(n: int, backends: list[str], pythonpath: str | None) -> dict:
+def _measure(
+    n: int, backends: list[str], pythonpath: str | None, expect: Path | None = None
+) -> dict:
+    """Run the snippet in a fresh interpreter (with `pythonpath` first on the path); `expect`:
+    the source tree whose `rcm_jax/` it must have imported."""
     env = dict(os.environ)
     if pythonpath is not None:
         env["PYTHONPATH"] = os.pathsep.join([pythonpath, env.get("PYTHONPATH", "")]).rstrip(
@@ -103,19 +122,36 @@ def _measure(n: int, backends: list[str], pythonpath: str | None) -> dict:
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     if proc.returncode or not lines:
         raise RuntimeError(f"step cost: the measurement failed:\n{proc.stderr[-2000:]}")
-    return json.loads(lines[-1][len("RESULT ") :])
+    result = json.loads(lines[-1][len("RESULT ") :])
+    want = None if expect is None else (Path(expect).resolve() / "rcm_jax")
+    if want is not None and Path(result["tree"]).resolve() != want:
+        raise RuntimeError(f"step cost: imported rcm_jax from {result['tree']}, not from {want}")
+    return result
 
 
-def step_cost(backends: list[str], n: int, baseline_rev: str | None = None) -> list[dict]:
+def step_cost(
+    backends: list[str],
+    n: int,
+    baseline_rev: str | None = None,
+    baseline_src: str | None = None,
+) -> list[dict]:
     """Rows of XLA's flops and bytes accessed per member of one control step (vmapped over n
-    thesis members), as traced and as compiled, for this checkout and, with `baseline_rev`, for
-    that git revision; `traced_sine_ops` counts the sine ops of the traced program (the DH
-    chain's 14 per evaluation, its forward-mode tangent's 7, the force profile's, the angles')."""
+    thesis members), as traced, compiled alone and compiled in a scan body, for this checkout
+    and, with `baseline_rev`, for that git revision (or the source tree `baseline_src`);
+    `traced_sine_ops` counts the sine ops of the traced program (the DH chain's 14 per
+    evaluation, its forward-mode tangent's 7, the force profile's, the angles')."""
     runs = []
+    if baseline_rev and baseline_src:
+        raise ValueError("--baseline-rev and --baseline-src: give one of them")
+    if baseline_src:
+        src = Path(baseline_src)
+        if not (src / "rcm_jax" / "__init__.py").is_file():
+            raise ValueError(f"--baseline-src {baseline_src}: expected a folder holding rcm_jax/")
+        runs.append((f"source {src.name}", _measure(n, backends, str(src.resolve()), src)))
     if baseline_rev:
         with tempfile.TemporaryDirectory() as tmp:
             tree = _source_tree(baseline_rev, Path(tmp))
-            runs.append((f"rev {baseline_rev}", _measure(n, backends, str(tree))))
+            runs.append((f"rev {baseline_rev}", _measure(n, backends, str(tree), tree)))
     runs.append(("this checkout", _measure(n, backends, None)))
     rows = []
     for code, result in runs:
@@ -128,8 +164,10 @@ def step_cost(backends: list[str], n: int, baseline_rev: str | None = None) -> l
                     batch=n,
                     traced_flops_per_member=r["traced"][0],
                     traced_bytes_per_member=r["traced"][1],
-                    compiled_flops_per_member=r["compiled"][0],
-                    compiled_bytes_per_member=r["compiled"][1],
+                    alone_flops_per_member=r["alone"][0],
+                    alone_bytes_per_member=r["alone"][1],
+                    in_scan_flops_per_member=r["in_scan"][0],
+                    in_scan_bytes_per_member=r["in_scan"][1],
                     traced_sine_ops=r["sines"],
                 )
             )

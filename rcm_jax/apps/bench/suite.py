@@ -143,7 +143,8 @@ def run_bench(args, log=print, partial=None) -> list[str]:
                 add("rollout profile", row)
     if "step-cost" in parts:
         n = max(_ints(args.sizes, "--sizes"))
-        for row in step_cost(backends, n, getattr(args, "baseline_rev", None)):
+        baseline = {k: getattr(args, k, None) for k in ("baseline_rev", "baseline_src")}
+        for row in step_cost(backends, n, **baseline):
             add("step cost", row)
     if "compile" in parts:
         for row in time_to_first_result():
