@@ -12,7 +12,7 @@ from rcm_jax.apps.bench.compile_time import time_to_first_result
 from rcm_jax.apps.bench.host import cpu_count, process_pool
 from rcm_jax.apps.bench.kernels import KERNELS, kernel_fns, kernel_program, kernel_throughput
 from rcm_jax.apps.bench.members import thesis_members
-from rcm_jax.apps.bench.profiling import kernel_profile, rollout_profile, step_cost
+from rcm_jax.apps.bench.profiling import kernel_profile, rollout_profile, step_cost_alone
 from rcm_jax.apps.bench.reference import (
     compare,
     kernel_references,
@@ -48,7 +48,7 @@ __all__ = [
     "rollout_profile",
     "rollout_throughput",
     "run_bench",
-    "step_cost",
+    "step_cost_alone",
     "targets",
     "thesis_members",
     "time_to_first_result",

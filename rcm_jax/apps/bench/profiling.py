@@ -51,10 +51,11 @@ def kernel_profile(kernel: str, n: int, x64: bool = True, repeats: int = 3, top:
     return rows
 
 
-def step_cost(backend: str, n: int) -> tuple[float | None, float | None]:
+def step_cost_alone(backend: str, n: int) -> tuple[float | None, float | None]:
     """XLA's (flops, bytes accessed) per member of one control step compiled on its own, vmapped
-    over n bench members (a rollout's loop body; XLA's cost analysis does not count loop trips).
-    None where the backend does not report them."""
+    over n bench members; None where the backend does not report them. Outside a loop XLA's
+    common-subexpression elimination can merge more than it does in a rollout's loop body: the
+    `step-cost` part (`rcm_jax.apps.bench.step_cost`) reports both counts."""
     batch = thesis_members(n, 0.01, backend)
     inputs = sim.inputs_for(batch)
 
@@ -88,7 +89,7 @@ def rollout_profile(backend: str, n: int, steps: int = 100, top: int = 12) -> li
     total, count = by_scope(dev, ops)
     n_steps = batch.n_steps
     dev_us = sum(us for _, us in dev) / n_steps
-    flops, nbytes = step_cost(backend, n)
+    flops, nbytes = step_cost_alone(backend, n)
     rows = [
         dict(
             part="rollout profile",
