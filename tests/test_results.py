@@ -1,6 +1,6 @@
 """The committed result stores were computed by the code in this checkout.
 
-A sweep store (`results/<name>/meta.json`) and a tuning checkpoint (`results/*/checkpoint.pkl`)
+A sweep store (`results/<name>/meta.json`) and a tuning checkpoint (`results/*/checkpoint.npz`)
 record the digest of rcm_jax's numeric layers and of their application's package
 (`rcm_jax.apps.provenance.code_digest`). Rerunning
 their command refuses a store of other code, so a stale committed store would both misstate
@@ -11,22 +11,23 @@ module, rerun the stores (the README names each command).
 from __future__ import annotations
 
 import json
-import pickle
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from rcm_jax.apps import provenance
+from rcm_jax.apps.sweep import store
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
-STORES = sorted(RESULTS.glob("*/meta.json")) + sorted(RESULTS.glob("*/checkpoint.pkl"))
+STORES = sorted(RESULTS.glob("*/meta.json")) + sorted(RESULTS.glob("*/checkpoint.npz"))
 
 
 def _code_hash(path: Path) -> str | None:
     if path.suffix == ".json":
         return json.loads(path.read_text()).get("code_hash")
-    with open(path, "rb") as fh:
-        return pickle.load(fh).get("code_hash")
+    with np.load(path, allow_pickle=False) as z:  # the checkpoint's JSON state
+        return json.loads(z["__state__"].tobytes()).get("code_hash")
 
 
 def test_there_are_committed_stores():
@@ -39,3 +40,19 @@ def test_committed_store_was_computed_by_this_code(path):
     assert _code_hash(path) == provenance.code_digest(*code), (
         f"{path.relative_to(RESULTS.parent)} was computed by other rcm_jax code: rerun it"
     )
+
+
+@pytest.mark.parametrize(
+    "path", sorted(RESULTS.glob("*/meta.json")), ids=lambda p: str(p.parent.name)
+)
+def test_every_committed_chunk_carries_its_own_provenance(path):
+    """Each chunk's checksum holds and names this store's sweep file and code (what a resume
+    trusts), and meta.json's progress is the chunks' own."""
+    meta = json.loads(path.read_text())
+    files = store.chunk_files(path.parent)
+    assert sorted(files) == list(range(meta["n_chunks"])) == meta["done_chunks"]
+    for i, chunk in files.items():
+        _, prov = store.read_chunk(chunk)
+        assert prov["sweep_hash"] == meta["sweep_hash"] and prov["code_hash"] == meta["code_hash"]
+        assert prov["chunk"] == i and prov["chunk_size"] == meta["chunk"]
+    assert not (path.parent / "chunks" / "damaged").exists()

@@ -61,6 +61,7 @@ def _changed(f: schema.Field):
         "task.trocar_world": [0.45, 0.55, 0.05],
         "observer.K_0": [11.0 + i for i in range(7)],
         "sensing.seed": 12345,
+        "task.gamma_deg": 45.0,
     }
     if f.name in special:
         return special[f.name]

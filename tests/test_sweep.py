@@ -203,8 +203,13 @@ def test_the_store_holds_a_row_per_member_with_metrics_and_metadata(full):
     kp = {int(r[0]): float(r[2]) for r in body}
     # diverged members are recorded as such, in their own rows only
     assert all(div[i] == (kp[i] > 1e6) for i in range(8))
-    est = header.index("estimation_rms")
-    assert all(np.isfinite(float(r[est])) for r in body if r[-1] == "false")
+    est, rcm = header.index("estimation_rms"), header.index("rcm_error_rms")
+    assert all(np.isfinite(float(r[rcm])) for r in body if r[-1] == "false")
+    # the estimation window starts at t_on + 5 / K_0: 0.135 s for K_0 = 40, after the run's
+    # 0.1 s (no data: NaN, not 0), 0.041 s for K_0 = 160
+    for r in body:
+        if r[-1] == "false":
+            assert np.isfinite(float(r[est])) == (float(r[1]) == 160.0), r
     meta = json.loads((out / "meta.json").read_text())
     assert meta["complete"] and meta["n_members"] == 8 and meta["chunk"] == 3
     assert meta["sweep_hash"] == sw.load_sweep(full["path"]).digest

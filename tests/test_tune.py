@@ -327,7 +327,7 @@ def test_short_tuning_run_lowers_the_validation_loss(tmp_path):
     """Seed 0 measured: validation 0.208 -> 0.111 (also lowered for n = 4 and 8 members and
     learning rates 0.1-0.5); the bound 0.8 leaves wide margin."""
     cfg = tune.load_tune_config(_tune_doc())
-    result = tune_run.run_tuning(cfg, checkpoint=tmp_path / "ck.pkl", log=_quiet)
+    result = tune_run.run_tuning(cfg, checkpoint=tmp_path / "ck.npz", log=_quiet)
     assert result["finished"] and result["steps_done"] == 4 and result["skipped"] == 0
     before, after = _val_losses(cfg, result)
     assert after < 0.8 * before
@@ -351,14 +351,14 @@ def test_best_theta_is_never_worse_than_the_start_on_validation():
 @pytest.mark.float32
 def test_interrupted_run_resumes_to_the_uninterrupted_result(tmp_path):
     cfg = tune.load_tune_config(_tune_doc())
-    full = tune_run.run_tuning(cfg, checkpoint=tmp_path / "full.pkl", log=_quiet)
-    part = tune_run.run_tuning(cfg, checkpoint=tmp_path / "part.pkl", max_steps=2, log=_quiet)
+    full = tune_run.run_tuning(cfg, checkpoint=tmp_path / "full.npz", log=_quiet)
+    part = tune_run.run_tuning(cfg, checkpoint=tmp_path / "part.npz", max_steps=2, log=_quiet)
     assert not part["finished"] and part["steps_done"] == 2 and len(part["history"]) == 2
     lines = []
-    rest = tune_run.run_tuning(cfg, checkpoint=tmp_path / "part.pkl", log=lines.append)
+    rest = tune_run.run_tuning(cfg, checkpoint=tmp_path / "part.npz", log=lines.append)
     assert any("resuming" in line and "step 2" in line for line in lines)
     assert rest["finished"] and rest["steps_done"] == 4
-    # same compiled program on the same inputs, state pickled losslessly: bit-identical
+    # same compiled program on the same inputs, state saved losslessly: bit-identical
     for key in ("theta", "best_theta"):
         assert set(rest[key]) == set(full[key])
         for name in full[key]:
@@ -370,7 +370,7 @@ def test_interrupted_run_resumes_to_the_uninterrupted_result(tmp_path):
 @pytest.mark.slow
 @pytest.mark.float32
 def test_checkpoint_of_another_config_is_refused(tmp_path):
-    ckpt = tmp_path / "ck.pkl"
+    ckpt = tmp_path / "ck.npz"
     tune_run.run_tuning(
         tune.load_tune_config(_tune_doc()), checkpoint=ckpt, max_steps=1, log=_quiet
     )
@@ -378,13 +378,9 @@ def test_checkpoint_of_another_config_is_refused(tmp_path):
     with pytest.raises(ValueError, match="another tuning file"):
         tune_run.run_tuning(other, checkpoint=ckpt, log=_quiet)
     # a checkpoint written by other rcm_jax code is refused too (its loss may differ)
-    import pickle
-
-    with open(ckpt, "rb") as fh:
-        saved = pickle.load(fh)
-    saved["code_hash"] = "0" * 16
-    with open(ckpt, "wb") as fh:
-        pickle.dump(saved, fh)
+    cfg = tune.load_tune_config(_tune_doc())
+    template = dict(tune_run.load_checkpoint(ckpt, tune_run.initial_state(cfg)))
+    tune_run.save_checkpoint(ckpt, dict(template, code_hash="0" * 16))
     with pytest.raises(ValueError, match="other rcm_jax code"):
         tune_run.run_tuning(tune.load_tune_config(_tune_doc()), checkpoint=ckpt, log=_quiet)
 
@@ -459,7 +455,7 @@ def _if_finite_state(state):
 
 def test_optimizer_skips_and_counts_non_finite_updates():
     """optax.apply_if_finite around clip + adam: a NaN or inf anywhere skips the whole update."""
-    opt = tune.optimizer(tune.load_tune_config({}))
+    opt = tune.optimizer(tune.load_tune_config(_tune_doc()))
     theta = {"K_0": jnp.full(7, -4.6), "K_rcm": jnp.zeros(3)}
     state = opt.init(theta)
     grads = {"K_0": jnp.ones(7).at[2].set(jnp.nan), "K_rcm": jnp.ones(3)}

@@ -4,68 +4,153 @@ mjcf | consistent`."""
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from rcm_jax.apps import runtime
+from rcm_jax.apps.progress import end_line
 
 # the context every command runs in; its home is `rcm_jax.apps.runtime` (kept here for callers)
 matmul_precision = runtime.matmul_precision
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: `rcm-jax simulate: error: ...`, exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _number(kind, low=None, strict=False):
+    """An argparse type: a finite `kind` (int or float) >= low (> low when `strict`)."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {kind.__name__}, got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+        if low is not None and (value <= low if strict else value < low):
+            raise argparse.ArgumentTypeError(
+                f"expected a number {'>' if strict else '>='} {low}, got {text!r}"
+            )
+        return value
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def _add_limits(p):
+    from rcm_jax.loop.budget import DEFAULT_LIMITS
+
+    d = DEFAULT_LIMITS
+
+    p.add_argument(
+        "--max-steps",
+        type=_number(float, 0, strict=True),
+        default=d.max_steps,
+        help=f"refuse runs of more physics steps in all (default {d.max_steps:.0e})",
+    )
+    p.add_argument(
+        "--max-members",
+        type=_number(int, 1),
+        default=d.max_members,
+        help=f"refuse sweeps or tuning sets of more members (default {d.max_members})",
+    )
+    p.add_argument(
+        "--max-gb",
+        type=_number(float, 0, strict=True),
+        default=d.max_bytes / 1e9,
+        help=f"refuse runs that hold or write more GB (default {d.max_bytes / 1e9:g})",
+    )
+
+
+def _limits(args):
+    from rcm_jax.loop.budget import Limits
+
+    return Limits(args.max_steps, args.max_members, args.max_gb * 1e9)
+
+
 def _cmd_demo(args) -> int:
     from rcm_jax.apps.experiments import run_kinematic
+    from rcm_jax.apps.files import check_output_dir
     from rcm_jax.apps.reproduce import run_reproduce
 
+    check_output_dir(args.out)
     run_kinematic(args.out + "/kinematic")
     run_reproduce(args.out + "/thesis", backend=args.backend)
     return 0
 
 
 def _cmd_reproduce(args) -> int:
+    from rcm_jax.apps.files import check_output_dir
     from rcm_jax.apps.reproduce import run_reproduce
-    from rcm_jax.loop.scenario import load_fragment
+    from rcm_jax.loop.scenario import load_fragment, validate
 
-    gains = load_fragment(args.gains) if args.gains else None
+    gains = None
+    if args.gains:
+        gains = load_fragment(args.gains, source=f"--gains {args.gains}")
+        validate(gains, f"--gains {args.gains}")  # its values, before the first experiment
+    check_output_dir(args.out)
     run_reproduce(args.out, backend=args.backend, quick=args.quick, gains=gains)
     return 0
 
 
 def _cmd_kinematic(args) -> int:
     from rcm_jax.apps.experiments import run_kinematic
+    from rcm_jax.apps.files import check_output_dir
 
+    check_output_dir(args.out)
     run_kinematic(args.out, K_range=args.k_range)
     return 0
 
 
 def _cmd_simulate(args) -> int:
+    import io
     import json
     from pathlib import Path
 
     import jax
     import numpy as np
 
+    from rcm_jax.apps.files import atomic_write, check_output_dir
     from rcm_jax.apps.progress import TextBar
     from rcm_jax.core.params import lwr4plus
     from rcm_jax.loop import progress
-    from rcm_jax.loop.metrics import trajectory_metrics
+    from rcm_jax.loop.metrics import empty_windows, trajectory_metrics
     from rcm_jax.loop.scenario import load_scenario
     from rcm_jax.loop.sim import simulate
 
-    sc = load_scenario(args.scenario)
+    sc = load_scenario(args.scenario, limits=_limits(args))
     if args.backend:
         sc = sc.replace(backend=args.backend)
-    progress.set_reporter(TextBar(Path(args.scenario).stem))
-    traj = jax.tree_util.tree_map(np.asarray, simulate(sc, progress=True))
-    progress.set_reporter(None)
+    stem = Path(args.scenario).stem
+    out = check_output_dir(
+        args.out if args.out is not None else Path("results") / "simulate" / stem
+    )
+    progress.set_reporter(TextBar(stem))
+    try:
+        traj = jax.tree_util.tree_map(np.asarray, simulate(sc, progress=True))
+    except KeyboardInterrupt:
+        raise runtime.RunInterruptedError("simulate: interrupted; nothing was written") from None
+    finally:
+        progress.set_reporter(None)
     p = lwr4plus()
     m = trajectory_metrics(traj, sc, p.q_min, p.q_max)
     metrics = {k: np.asarray(v).tolist() for k, v in m._asdict().items()}
-    out = Path(args.out or Path("results") / "simulate" / Path(args.scenario).stem)
     out.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out / "trajectory.npz", **traj._asdict())
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **traj._asdict())
+    atomic_write(out / "trajectory.npz", buf.getvalue())
+    atomic_write(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     for k, v in metrics.items():
         print(f"{k:28s} {v}")
+    empty = empty_windows(traj, sc)
+    if empty:
+        print(f"no data (NaN): {', '.join(empty)}")
+    if metrics["diverged"]:
+        print("diverged: the run left physical bounds; its metrics are not to be trusted")
     print(f"wrote {out}/trajectory.npz and metrics.json")
     return 0
 
@@ -73,7 +158,7 @@ def _cmd_simulate(args) -> int:
 def _cmd_sweep(args) -> int:
     from rcm_jax.apps.sweep import load_sweep, run_sweep
 
-    sweep = load_sweep(args.file, gains=args.gains)
+    sweep = load_sweep(args.file, gains=args.gains, limits=_limits(args))
     result = run_sweep(sweep, out=args.out, chunk=args.chunk, max_chunks=args.max_chunks)
     if not result["complete"]:
         return 1
@@ -113,26 +198,35 @@ def _cmd_bench(args) -> int:
 
 def _cmd_tune(args) -> int:
     import time
-    from pathlib import Path
 
+    from rcm_jax.apps.files import check_output_dir, store_lock
     from rcm_jax.apps.tuning import load_tune_config, random_search, run_tuning, write_report
 
-    cfg = load_tune_config(args.file)
-    out = Path(args.out)
-    result = run_tuning(cfg, checkpoint=out / "checkpoint.pkl")
-    if not result["finished"]:
-        print("tune: stopped before the end; run again to resume")
-        return 1
-    t0 = time.perf_counter()
-    best, _ = random_search(cfg, result["steps_done"], result["train"], result["loss"], cfg.seed)
-    write_report(cfg, result, out, time.perf_counter() - t0, best)
+    cfg = load_tune_config(args.file, limits=_limits(args))
+    out = check_output_dir(args.out)
+    with store_lock(out, "tuning folder"):
+        result = run_tuning(cfg, checkpoint=out / "checkpoint.npz")
+        if not result["finished"]:
+            print("tune: stopped before the end; run again to resume")
+            return 1
+        t0 = time.perf_counter()
+        best, _ = random_search(
+            cfg, result["steps_done"], result["train"], result["loss"], cfg.seed
+        )
+        write_report(cfg, result, out, time.perf_counter() - t0, best)
     return 0
 
 
 def _cmd_mjcf(args) -> int:
-    from rcm_jax.apps.files import atomic_write
+    from pathlib import Path
+
+    from rcm_jax.apps.files import atomic_write, check_output_dir
+    from rcm_jax.loop.inputs import InputError
     from rcm_jax.loop.mjcf import consistent_mjcf_xml
 
+    if Path(args.out).is_dir():
+        raise InputError(f"--out {args.out}: is a folder; expected a file name")
+    check_output_dir(Path(args.out).parent if str(args.out).strip() else "", "--out")
     text, report = consistent_mjcf_xml(trocar_world=tuple(args.trocar))
     path = atomic_write(args.out, text)
     print(f"wrote {path}: {report.describe()}")
@@ -164,8 +258,8 @@ def main(argv=None) -> int:
 
     Before the command, the process gets XLA's CPU flags and matplotlib's headless backend
     (`rcm_jax.apps.runtime`); the command runs at full float32 matmul precision."""
-    parser = argparse.ArgumentParser(prog="rcm-jax", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="rcm-jax", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("demo", help="the main job: kinematic RCM experiment on the CPU")
     p.add_argument("--out", default="results", help="results directory (default: results)")
@@ -190,29 +284,36 @@ def main(argv=None) -> int:
 
     p = sub.add_parser("kinematic", help="thesis section 5.2 kinematic RCM experiment")
     p.add_argument("--out", default="results/kinematic")
-    p.add_argument("--k-range", type=float, default=5.0, help="joint-range null-space gain")
+    p.add_argument(
+        "--k-range", type=_number(float, 0), default=5.0, help="joint-range null-space gain"
+    )
     p.set_defaults(func=_cmd_kinematic)
 
     p = sub.add_parser("simulate", help="run one scenario TOML in closed loop")
     p.add_argument("scenario", help="scenario file, e.g. sweeps/scenarios/breathing_contact.toml")
     p.add_argument("--out", default=None, help="output directory (default results/simulate/NAME)")
     p.add_argument("--backend", choices=("model", "mjx"), default=None)
+    _add_limits(p)
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("tune", help="tune gains by gradients through closed-loop rollouts")
     p.add_argument("file", help="tuning file, e.g. sweeps/tune_default.toml")
     p.add_argument("--out", default="results/tuning")
+    _add_limits(p)
     p.set_defaults(func=_cmd_tune)
 
     p = sub.add_parser("sweep", help="run (or resume) a parameter sweep file into a result store")
     p.add_argument("file", help="sweep file, e.g. sweeps/observer_bandwidth.toml")
     p.add_argument("--out", default=None, help="result directory (default results/<name>)")
-    p.add_argument("--chunk", type=int, default=None, help="members per compiled call")
-    p.add_argument("--max-chunks", type=int, default=None, help="stop after this many chunks")
+    p.add_argument("--chunk", type=_number(int, 1), default=None, help="members per compiled call")
+    p.add_argument(
+        "--max-chunks", type=_number(int, 0), default=None, help="stop after this many chunks"
+    )
     p.add_argument("--no-plot", action="store_true", help="skip the figures at the end")
     p.add_argument(
         "--gains", default=None, help="scenario fragment merged into the base (tuned_gains.toml)"
     )
+    _add_limits(p)
     p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("plot", help="redraw a sweep's figures from its result store")
@@ -255,22 +356,42 @@ def main(argv=None) -> int:
 
     p = sub.add_parser("mjcf", help="fit consistent inertias and write the MJCF model")
     p.add_argument("--out", default="mjcf/lwr4plus.xml")
-    p.add_argument("--trocar", type=float, nargs=3, default=(0.5, 0.5, 0.0), metavar="X")
+    p.add_argument("--trocar", type=_number(float), nargs=3, default=(0.5, 0.5, 0.0), metavar="X")
     p.set_defaults(func=_cmd_mjcf)
 
     p = sub.add_parser("consistent", help="report inertia consistency and the equivalent set")
     p.set_defaults(func=_cmd_consistent)
 
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as done:  # --help (0) or a usage error (2, one line printed)
+        return done.code if isinstance(done.code, int) else 2
     args.argv = list(sys.argv[1:] if argv is None else argv)[1:]
     runtime.configure_xla_cpu()  # before the command's first JAX computation starts XLA
     runtime.use_headless_matplotlib()
     try:
         with runtime.matmul_precision():
             return args.func(args)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"rcm-jax {args.command}: error: {err}", file=sys.stderr)
+    except runtime.RunInterruptedError as err:
+        end_line()
+        print(f"rcm-jax {args.command}: {_one_line(err)}", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:
+        end_line()
+        print(f"rcm-jax {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError) as err:  # InputError, a store's refusal, a missing file
+        end_line()
+        print(f"rcm-jax {args.command}: error: {_one_line(err)}", file=sys.stderr)
         return 2
+
+
+def _one_line(err: BaseException) -> str:
+    """The message of `err` on one line (an OSError with its file name)."""
+    text = str(err)
+    if isinstance(err, OSError) and err.filename and str(err.filename) not in text:
+        text = f"{err.filename}: {text}"
+    return " ".join(text.split())
 
 
 if __name__ == "__main__":

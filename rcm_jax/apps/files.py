@@ -1,9 +1,44 @@
-"""Writing result files so that a reader never sees half a file."""
+"""Result files: written atomically, checked before any computation, locked while in use.
+
+- `atomic_write`: a reader never sees half a file.
+- `check_output_dir`: an output folder that can be created and written, checked before a
+  command computes anything (not an existing file, no file in its path, writable).
+- `store_lock`: an exclusive lock on a result folder for as long as a command writes it; a
+  second process is refused with a message naming the holder (the lock is the kernel's
+  `flock`, so a killed holder leaves no stale lock behind).
+- `set_aside`: a damaged file moved out of the way (never deleted), with the reason.
+- `save_checked_npz` / `load_checked_npz`: an NPZ of arrays with a JSON document (its
+  provenance or state) and a checksum of both, loaded without pickle (`DamagedFileError` says
+  why a file cannot be trusted).
+"""
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import io
+import json
 import os
+import socket
+import stat
+import sys
+import time
+import zipfile
+import zlib
 from pathlib import Path
+
+import numpy as np
+
+from rcm_jax.loop.inputs import InputError
+
+
+class StoreBusyError(ValueError):
+    """Another process holds the result folder's lock."""
+
+
+class DamagedFileError(Exception):
+    """A result file that cannot be trusted: unreadable or truncated, without its document or
+    checksum, or with contents that do not match the checksum."""
 
 
 def atomic_write(path: str | Path, data: bytes | str) -> Path:
@@ -19,3 +54,149 @@ def atomic_write(path: str | Path, data: bytes | str) -> Path:
         os.fsync(fh.fileno())
     os.replace(tmp, path)
     return path
+
+
+def check_output_dir(path: str | Path | None, option: str = "--out") -> Path:
+    """`path` as a Path if it can be a command's output folder: a non-empty name that is an
+    existing writable folder, or one that can be created (no file along the way, the first
+    existing ancestor a writable folder); else an `InputError` naming `option` and the path.
+    Creates nothing."""
+    if path is None or str(path).strip() == "":
+        raise InputError(f"{option}: expected a folder name, got an empty string")
+    p = Path(path)
+    where = f"{option} {p}"
+    probe = p
+    while True:
+        try:
+            st_is_dir = probe.is_dir()
+            exists = probe.exists() or probe.is_symlink()
+        except OSError as err:  # a symlink loop, a name too long
+            raise InputError(f"{where}: cannot be used ({err.strerror or err})") from None
+        if exists and not st_is_dir:
+            what = "is a file" if probe == p else f"lies below the file {probe}"
+            raise InputError(f"{where}: {what}; expected a folder")
+        if exists:
+            break
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise InputError(f"{where}: {probe} is not writable")
+    return p
+
+
+def set_aside(path: Path, reason: str, then: str = "it will be recomputed", log=print) -> Path:
+    """Move the damaged file `path` to `<folder>/damaged/<name>.<time>` (kept, never deleted)
+    and log one line naming it, the reason and what happens next (`then`). Returns the new
+    path."""
+    dest_dir = path.parent / "damaged"
+    dest_dir.mkdir(exist_ok=True)
+    stem = f"{path.name}.{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
+    dest, n = dest_dir / stem, 1
+    while dest.exists() or dest.is_symlink():  # never over an earlier copy
+        dest, n = dest_dir / f"{stem}-{n}", n + 1
+    os.replace(path, dest)
+    log(f"{path}: {reason}; set aside as {dest}, {then}")
+    return dest
+
+
+@contextlib.contextmanager
+def store_lock(folder: str | Path, what: str = "result folder"):
+    """Hold an exclusive lock on `folder` (created if missing) for the block; `StoreBusyError`
+    naming the holder (pid, host, start, command) if another process holds it."""
+    import fcntl
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / ".lock"
+    with open(path, "a+") as fh:  # closing the descriptor releases the lock
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            try:
+                holder = json.loads(fh.read() or "{}")
+            except ValueError:
+                holder = {}
+            who = (
+                f"pid {holder.get('pid', '?')} on {holder.get('host', '?')} since "
+                f"{holder.get('since', '?')} ({holder.get('command', '?')})"
+            )
+            raise StoreBusyError(
+                f"{folder}: this {what} is in use by {who}; wait for it to finish, or stop it"
+            ) from None
+        fh.seek(0)
+        fh.truncate()
+        holder = dict(
+            pid=os.getpid(),
+            host=socket.gethostname(),
+            since=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            command=" ".join(["rcm-jax", *sys.argv[1:]])[:200],
+        )
+        fh.write(json.dumps(holder))
+        fh.flush()
+        yield path
+
+
+def digest_arrays(arrays: dict, extra: bytes = b"") -> str:
+    """sha256 (hex) of `extra` and the named arrays (names, dtypes, shapes and bytes, in name
+    order): equal for equal content, whatever the file's compression."""
+    h = hashlib.sha256(extra)
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+CHECKSUM_KEY = "__checksum__"
+
+
+def is_regular_file(path: str | Path) -> bool:
+    """Whether `path` is (or links to) a regular file: never True for a FIFO or a device,
+    which would block or never end when read."""
+    try:
+        return stat.S_ISREG(os.stat(path).st_mode)
+    except OSError:
+        return False
+
+
+def save_checked_npz(path: str | Path, arrays: dict, doc: dict, key: str) -> None:
+    """`arrays` to `path` (atomically, uncompressed NPZ), with the JSON `doc` as the uint8
+    array `key` and `__checksum__`, the sha256 of the arrays and the document."""
+    meta = json.dumps(doc, sort_keys=True).encode()
+    checksum = digest_arrays(arrays, meta)
+    buf = io.BytesIO()
+    np.savez(
+        buf,
+        **arrays,
+        **{key: np.frombuffer(meta, np.uint8)},
+        **{CHECKSUM_KEY: np.frombuffer(checksum.encode(), np.uint8)},
+    )
+    atomic_write(path, buf.getvalue())
+
+
+def load_checked_npz(path: str | Path, key: str) -> tuple[dict, dict]:
+    """(arrays, document) of a file written by `save_checked_npz` with the same `key`, loaded
+    without pickle; `DamagedFileError` saying why it cannot be trusted."""
+    if not is_regular_file(path):
+        raise DamagedFileError("not a regular file (a folder, device, FIFO or broken link)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+        raise DamagedFileError(f"unreadable ({type(err).__name__}: {err})") from None
+    meta = arrays.pop(key, None)
+    checksum = arrays.pop(CHECKSUM_KEY, None)
+    if meta is None or checksum is None:
+        label = key.strip("_")
+        raise DamagedFileError(f"no {label} or checksum (written by an older rcm_jax)")
+    if digest_arrays(arrays, meta.tobytes()) != checksum.tobytes().decode(errors="replace"):
+        raise DamagedFileError("checksum mismatch: its contents were changed or damaged")
+    try:
+        doc = json.loads(meta.tobytes())
+    except ValueError:
+        raise DamagedFileError(f"its {key} is not JSON") from None
+    if not isinstance(doc, dict):
+        raise DamagedFileError(f"its {key} is not a table")
+    return arrays, doc

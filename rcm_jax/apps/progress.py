@@ -1,9 +1,31 @@
-"""A text progress bar, a sink for `rcm_jax.loop.progress.set_reporter`."""
+"""A text progress bar, a sink for `rcm_jax.loop.progress.set_reporter`; `end_line` ends a bar's
+line left open (redrawn in place with `\r`), so that a message printed next starts a line."""
 
 from __future__ import annotations
 
 import sys
 import time
+
+_OPEN: dict[int, object] = {}  # streams whose last write was a bar without its newline
+
+
+def drew(stream, text: str) -> None:
+    """Write `text` (a bar, redrawn in place) to `stream` and remember whether its line is
+    still open."""
+    stream.write(text)
+    stream.flush()
+    if text.endswith("\n"):
+        _OPEN.pop(id(stream), None)
+    else:
+        _OPEN[id(stream)] = stream
+
+
+def end_line() -> None:
+    """End every bar line left open (a newline), e.g. before an error message."""
+    for stream in list(_OPEN.values()):
+        stream.write("\n")
+        stream.flush()
+    _OPEN.clear()
 
 
 class TextBar:
@@ -25,5 +47,4 @@ class TextBar:
         n = int(round(self.width * fraction))
         bar = "#" * n + "." * (self.width - n)
         end = "\n" if fraction >= 1.0 else ""
-        self.stream.write(f"\r{self.label} [{bar}] {100 * fraction:5.1f}%  ETA {eta:5.0f} s{end}")
-        self.stream.flush()
+        drew(self.stream, f"\r{self.label} [{bar}] {100 * fraction:5.1f}%  ETA {eta:5.0f} s{end}")

@@ -114,3 +114,8 @@ def matmul_precision():
     if os.environ.get("JAX_DEFAULT_MATMUL_PRECISION"):
         return contextlib.nullcontext()
     return jax.default_matmul_precision("highest")
+
+
+class RunInterruptedError(Exception):
+    """A command stopped by Ctrl-C (SIGINT); the message says what was kept and how to resume.
+    The CLI prints it as one line and exits with status 130."""

@@ -1,7 +1,13 @@
 """Summary figures of one closed-loop trajectory (pure JAX, vmappable over a batch).
 
 Windows: RCM metrics use `t >= settle_time`; estimation metrics additionally wait for the
-observer, `t >= t_on + 5 / min(K_0)` (five time constants of the slowest channel).
+observer, `t >= t_on + 5 / min(K_0)` (five time constants of the slowest channel). A metric whose
+window holds no sample is NaN ("no data", never 0.0); `empty_windows` names them.
+
+A member is `diverged` when its state left physical bounds: the step's own flag (a non-finite
+state, a joint beyond `step.DIVERGED_Q`), any non-finite joint angle, velocity, force estimate or
+RCM error, a joint speed above `MAX_JOINT_SPEED`, or an RCM error above `MAX_RCM_ERROR` (the
+trocar is then no longer on the tool).
 """
 
 from __future__ import annotations
@@ -15,6 +21,15 @@ from rcm_jax.loop.scenario import Scenario
 from rcm_jax.loop.sim import Trajectory
 
 MAX_LAG_S = 0.5  # s, largest estimation lag searched
+MAX_RCM_ERROR = 0.5  # m, above the tool's length (0.308 m from P6 to P7): the RCM is lost
+MAX_JOINT_SPEED = 100.0  # rad/s, 50x the LWR 4+'s joint speed limits
+RCM_WINDOW = ("rcm_error_max", "rcm_error_rms", "contact_force_rms", "contact_force_peak")
+ESTIMATION_WINDOW = (
+    "estimation_rms",
+    "estimation_rms_rel",
+    "estimation_rms_axis_rel",
+    "estimation_lag",
+)
 
 
 class Metrics(NamedTuple):
@@ -32,20 +47,41 @@ class Metrics(NamedTuple):
 
 
 def _masked_mean(x, mask):
+    """Mean over the leading axis where `mask`; NaN where the mask is empty."""
     w = mask.astype(x.dtype)
     while w.ndim < x.ndim:
         w = w[..., None]
-    return jnp.sum(jnp.where(w > 0, x, 0.0), axis=0) / jnp.maximum(jnp.sum(w, axis=0), 1.0)
+    count = jnp.sum(w, axis=0)
+    mean = jnp.sum(jnp.where(w > 0, x, 0.0), axis=0) / jnp.maximum(count, 1.0)
+    return jnp.where(count > 0, mean, jnp.nan)
+
+
+def _windows(t, sc: Scenario):
+    settled = t >= sc.settle_time
+    obs_start = jnp.maximum(sc.settle_time, sc.force.t_on + 5.0 / jnp.min(sc.K_0))
+    return settled, t >= obs_start
+
+
+def empty_windows(traj: Trajectory, sc: Scenario) -> list[str]:
+    """The names of the metrics of one trajectory whose window holds no sample (they are NaN):
+    a run shorter than `settle_time`, or than the observer's settling after the force's onset.
+    """
+    settled, estimating = _windows(jnp.asarray(traj.t), sc)
+    names = []
+    if not bool(jnp.any(settled)):
+        names += RCM_WINDOW
+    if not bool(jnp.any(estimating)):
+        names += ESTIMATION_WINDOW
+    return names
 
 
 def trajectory_metrics(traj: Trajectory, sc: Scenario, q_min, q_max) -> Metrics:
     """Metrics of one trajectory. q_min, q_max: (7,) rad joint limits."""
     traj = jax.tree_util.tree_map(jnp.asarray, traj)
     t = traj.t
-    settled = t >= sc.settle_time
-    obs_start = jnp.maximum(sc.settle_time, sc.force.t_on + 5.0 / jnp.min(sc.K_0))
-    estimating = t >= obs_start
-    rcm_max = jnp.max(jnp.where(settled, traj.e_rcm, 0.0))
+    settled, estimating = _windows(t, sc)
+    nan = jnp.asarray(jnp.nan, traj.e_rcm.dtype)
+    rcm_max = jnp.where(jnp.any(settled), jnp.max(jnp.where(settled, traj.e_rcm, 0.0)), nan)
     rcm_rms = jnp.sqrt(_masked_mean(traj.e_rcm**2, settled))
     err = traj.f_hat - traj.f_ext
     est_axis = jnp.sqrt(_masked_mean(err**2, estimating))
@@ -78,11 +114,22 @@ def trajectory_metrics(traj: Trajectory, sc: Scenario, q_min, q_max) -> Metrics:
         shifted = traj.f_ext[jnp.clip(idx - k, 0, None)]
         ok = estimating & (idx - k >= 0)
         value = jnp.sum(_masked_mean((traj.f_hat - shifted) ** 2, ok))
-        return jnp.where(k * dt_log < max_lag, value, jnp.inf)
+        usable = (k * dt_log < max_lag) & jnp.any(ok)  # an empty window is no match
+        return jnp.where(usable, value, jnp.inf)
 
     lag = jnp.argmin(jax.vmap(misfit)(jnp.arange(n_lag))) * dt_log
+    lag = jnp.where(jnp.any(estimating), lag, nan)
     margin = jnp.min(jnp.minimum(traj.q - q_min, q_max - traj.q))
-    diverged = traj.diverged[-1] | ~jnp.all(jnp.isfinite(traj.q))
+    finite = (
+        jnp.all(jnp.isfinite(traj.q))
+        & jnp.all(jnp.isfinite(traj.qd))
+        & jnp.all(jnp.isfinite(traj.f_hat))
+        & jnp.all(jnp.isfinite(traj.e_rcm))
+    )
+    bounded = (jnp.max(jnp.abs(traj.qd)) <= MAX_JOINT_SPEED) & (
+        jnp.max(traj.e_rcm) <= MAX_RCM_ERROR
+    )
+    diverged = traj.diverged[-1] | ~finite | ~bounded
     return Metrics(
         rcm_error_max=rcm_max,
         rcm_error_rms=rcm_rms,
@@ -92,7 +139,9 @@ def trajectory_metrics(traj: Trajectory, sc: Scenario, q_min, q_max) -> Metrics:
         estimation_lag=lag,
         force_scale=scale,
         contact_force_rms=contact_rms,
-        contact_force_peak=jnp.max(jnp.where(settled, f_norm, 0.0)),
+        contact_force_peak=jnp.where(
+            jnp.any(settled), jnp.max(jnp.where(settled, f_norm, 0.0)), nan
+        ),
         joint_limit_margin=margin,
         diverged=diverged,
     )

@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import tomllib
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -25,6 +24,8 @@ from rcm_jax.core import profiles
 from rcm_jax.core.params import lwr4plus
 from rcm_jax.core.rcm import ControlOptions, RCMGains
 from rcm_jax.loop import schema
+from rcm_jax.loop.budget import DEFAULT_LIMITS, Limits, scenario_size
+from rcm_jax.loop.inputs import InputError, read_toml
 from rcm_jax.loop.schema import check_value
 
 __all__ = [
@@ -122,13 +123,18 @@ class Scenario:
         return dataclasses.replace(self, **changes)
 
 
-def validate(doc: dict, source: str = "scenario") -> dict:
+def validate(doc: dict, source: str = "scenario", limits: Limits | None = DEFAULT_LIMITS) -> dict:
     """Check a scenario document (parsed TOML) and fill defaults; returns {section: {key: value}}.
 
-    Raises ValueError naming `section.key` for unknown keys, wrong types and out-of-range values.
+    Raises `InputError` (a ValueError) naming `section.key` for unknown keys, wrong types,
+    out-of-range values and inconsistent fields, and refuses a run larger than `limits`
+    (`rcm_jax.loop.budget`; None: no size limit). A `timing.settle_time` that the document
+    sets to other than its default must lie before the end of the run (the metric window would
+    be empty); with the default (2 s) a shorter run is legal, and its RCM metrics read NaN
+    ("no data", named by `rcm_jax.loop.metrics.empty_windows`).
     """
     if not isinstance(doc, dict):
-        raise ValueError(f"{source}: expected a table of sections")
+        raise InputError(f"{source}: expected a table of sections")
     schema.check_keys(doc, source)
     out: dict[str, dict[str, Any]] = {}
     for section, fields in schema.SECTIONS.items():
@@ -138,6 +144,15 @@ def validate(doc: dict, source: str = "scenario") -> dict:
             value = given.get(key, f.default_value)
             out[section][key] = f.check_value(value, f"{source}: {section}.{key}")
     _cross_checks(out, source)
+    settle = doc.get("timing", {}).get("settle_time")
+    duration = out["timing"]["duration"]
+    if settle not in (None, schema.field("timing.settle_time").default) and settle >= duration:
+        raise InputError(
+            f"{source}: timing.settle_time ({settle} s) must lie before the end of the run "
+            f"(timing.duration = {duration} s): the metrics' window t >= settle_time is empty"
+        )
+    if limits is not None:
+        scenario_size(out).check(limits, source, "the scenario")
     return out
 
 
@@ -145,6 +160,8 @@ class _Geometry(NamedTuple):
     base_height: float  # m, the base above the world origin (T_world_base z, eq. 5.8)
     tool: float  # m, P6 to the tool tip P7 along z7 (flange + tool)
     reach: float  # m, shoulder to wrist (d3 + d5)
+    q_min: tuple[float, ...]  # (7,) rad joint limits
+    q_max: tuple[float, ...]
 
 
 @functools.cache
@@ -154,51 +171,81 @@ def _lwr_geometry() -> _Geometry:
     parameters were loaded in (float32: 0.3105 -> 0.31049999594688416)."""
     p = lwr4plus()
     lengths = (p.T_world_base[2, 3], p.tool_offset, p.d[2] + p.d[4])
-    return _Geometry(*(round(float(x), 6) for x in lengths))
+    limits = (
+        tuple(round(float(x), 6) for x in p.q_min),
+        tuple(round(float(x), 6) for x in p.q_max),
+    )
+    return _Geometry(*(round(float(x), 6) for x in lengths), *limits)
+
+
+def reach_distance(trocar_world, lam: float, gamma_deg: float) -> float:
+    """m, a conservative distance from the shoulder to P6 with the tool through
+    `trocar_world` (3,) m at fraction `lam` and penetration angle `gamma_deg` (P6 on the side
+    toward the base); the arm reaches it if it is at most the shoulder-wrist reach."""
+    geo = _lwr_geometry()
+    trocar_base_z = trocar_world[2] - geo.base_height
+    horiz = math.hypot(trocar_world[0], trocar_world[1])
+    g = math.radians(gamma_deg)
+    dx = horiz - lam * geo.tool * math.cos(g)
+    dz = trocar_base_z + lam * geo.tool * math.sin(g)
+    return math.hypot(dx, dz)
+
+
+def check_reach(task: dict, source: str) -> None:
+    """InputError naming `source` if P6 would lie beyond the arm's reach at any lambda of the
+    checked [task] table (its schedule and lambda0)."""
+    reach = _lwr_geometry().reach
+    for lam in list(task["lambda_schedule"]) + [task["lambda0"]]:
+        dist = reach_distance(task["trocar_world"], lam, task["gamma_deg"])
+        if dist > reach:
+            raise InputError(
+                f"{source}: task.trocar_world {task['trocar_world']} is unreachable: P6 would lie "
+                f"{dist:.3f} m from the shoulder at lambda_d = {lam} (reach {reach} m)"
+            )
 
 
 def _cross_checks(cfg: dict, source: str):
     task, timing = cfg["task"], cfg["timing"]
     if len(task["lambda_schedule"]) != len(task["lambda_schedule_times"]):
-        raise ValueError(
+        raise InputError(
             f"{source}: task.lambda_schedule and task.lambda_schedule_times must have equal "
             f"lengths ({len(task['lambda_schedule'])} != {len(task['lambda_schedule_times'])})"
         )
     times = task["lambda_schedule_times"]
     if times[0] != 0 or any(b <= a for a, b in zip(times, times[1:], strict=False)):
-        raise ValueError(f"{source}: task.lambda_schedule_times must start at 0 and increase")
+        raise InputError(f"{source}: task.lambda_schedule_times must start at 0 and increase")
+    geo = _lwr_geometry()
+    for i, (q, lo, hi) in enumerate(zip(task["q0"], geo.q_min, geo.q_max, strict=True)):
+        if not lo <= q <= hi:
+            raise InputError(
+                f"{source}: task.q0[{i}] = {q} rad lies outside the joint's range [{lo}, {hi}] rad"
+            )
     dt = timing["dt"]
     k0dt = np.asarray(cfg["observer"]["K_0"]) * dt
     if np.any(k0dt >= 2):
         i = int(np.argmax(k0dt >= 2))
-        raise ValueError(
+        raise InputError(
             f"{source}: observer.K_0[{i}] * timing.dt = {k0dt[i]:.3g}; the discrete observer "
             "needs K_0 dt < 2 (stable) and < 1 (no ringing)"
         )
+    nyquist = 0.5 / dt
+    for name in ("force.frequency", "force.frequency2", "contact.motion_hz"):
+        section, _, key = name.partition(".")
+        if cfg[section][key] > nyquist:
+            raise InputError(
+                f"{source}: {name} = {cfg[section][key]} Hz lies above the Nyquist frequency "
+                f"of timing.dt ({nyquist:g} Hz): the control loop cannot follow it"
+            )
     n = timing["duration"] / dt
     if abs(n - round(n)) > 1e-6 * max(1.0, n):
-        raise ValueError(f"{source}: timing.duration must be a multiple of timing.dt")
+        raise InputError(f"{source}: timing.duration must be a multiple of timing.dt")
     if round(n) % timing["log_every"]:
-        raise ValueError(
+        raise InputError(
             f"{source}: timing.log_every ({timing['log_every']}) must divide the number of "
             f"steps ({round(n)})"
         )
     # Reachability: P6 at the largest lambda_d must lie within the arm's shoulder-wrist reach.
-    geo = _lwr_geometry()
-    trocar_base_z = task["trocar_world"][2] - geo.base_height
-    horiz = math.hypot(task["trocar_world"][0], task["trocar_world"][1])
-    g = math.radians(task["gamma_deg"])
-    L = geo.tool
-    for lam in task["lambda_schedule"] + [task["lambda0"]]:
-        # P6 on the side toward the base (psi default): conservative distance estimate
-        dx = horiz - lam * L * math.cos(g)
-        dz = trocar_base_z + lam * L * math.sin(g)
-        if math.hypot(dx, dz) > geo.reach:
-            raise ValueError(
-                f"{source}: task.trocar_world {task['trocar_world']} is unreachable: P6 would lie "
-                f"{math.hypot(dx, dz):.3f} m from the shoulder at lambda_d = {lam} "
-                f"(reach {geo.reach} m)"
-            )
+    check_reach(task, source)
 
 
 def scenario_from_config(cfg: dict, dtype=None) -> Scenario:
@@ -207,21 +254,25 @@ def scenario_from_config(cfg: dict, dtype=None) -> Scenario:
     return Scenario(**schema.scenario_values(cfg, dtype or jnp.zeros(()).dtype))
 
 
-def make_scenario(overrides: dict | None = None, dtype=None, source: str = "scenario") -> Scenario:
-    """A scenario from thesis defaults plus `overrides` ({section: {key: value}}), validated."""
-    return scenario_from_config(validate(overrides or {}, source), dtype)
+def make_scenario(
+    overrides: dict | None = None,
+    dtype=None,
+    source: str = "scenario",
+    limits: Limits | None = DEFAULT_LIMITS,
+) -> Scenario:
+    """A scenario from thesis defaults plus `overrides` ({section: {key: value}}), validated
+    (see `validate`)."""
+    return scenario_from_config(validate(overrides or {}, source, limits), dtype)
 
 
-def load_fragment(path: str | Path) -> dict:
+def load_fragment(path: str | Path, source: str | None = None) -> dict:
     """A scenario TOML fragment ({section: {key: value}}, e.g. `rcm-jax tune`'s tuned_gains.toml)
     whose sections and keys are checked against the scenario schema (values are checked when
-    the fragment is merged into a scenario)."""
-    path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{path}: not valid TOML: {err}") from err
-    schema.check_keys(doc, str(path))
+    the fragment is merged into a scenario). Errors name `source` (default: the path; the CLI
+    passes "--gains PATH")."""
+    source = source or str(path)
+    doc, _ = read_toml(path, source)
+    schema.check_keys(doc, source)
     return doc
 
 
@@ -233,11 +284,8 @@ def merge_config(base: dict, over: dict) -> dict:
     return out
 
 
-def load_scenario(path: str | Path, dtype=None) -> Scenario:
-    """Read and validate a scenario TOML file (errors name the file and the key)."""
-    path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{path}: not valid TOML: {err}") from err
-    return make_scenario(doc, dtype, source=str(path))
+def load_scenario(path: str | Path, dtype=None, limits: Limits | None = DEFAULT_LIMITS) -> Scenario:
+    """Read and validate a scenario TOML file (errors name the file and the key; see
+    `rcm_jax.loop.inputs.read_text` for the files refused)."""
+    doc, _ = read_toml(path)
+    return make_scenario(doc, dtype, source=str(path), limits=limits)

@@ -36,6 +36,7 @@ import numpy as np
 from rcm_jax.core import profiles
 from rcm_jax.core.params import thesis_scenario_table
 from rcm_jax.core.rcm import ControlOptions, RCMGains
+from rcm_jax.loop.inputs import InputError, shown
 
 KINDS = ("float", "int", "str", "bool")
 CHECKS = ("nonneg", "pos", "unit", "unitvec")  # or a tuple of allowed strings, or None
@@ -61,6 +62,8 @@ class Field:
         than a traced leaf.
     convert: a `CONVERSIONS` entry applied before the value becomes a leaf ("radians").
     dtype: the leaf's dtype where it is not the scenario's float dtype ("uint32" for the seed).
+    high, low: the largest and smallest values allowed (inclusive), or None (no bound beyond
+        `check`'s).
     """
 
     section: str
@@ -75,6 +78,8 @@ class Field:
     static: bool = False
     convert: str | None = None
     dtype: str | None = None
+    high: float | None = None
+    low: float | None = None
 
     def __post_init__(self):
         # hashable and immutable: lists become tuples, a single target a 1-tuple
@@ -113,7 +118,7 @@ class Field:
 
     def check_value(self, value: Any, where: str) -> Any:
         """`value` if it fits this field, else ValueError naming `where` and the expectation."""
-        return check_value(where, value, self.kind, self.shape, self.check)
+        return check_value(where, value, self.kind, self.shape, self.check, self.high, self.low)
 
     def leaf(self, value: Any, dtype) -> Any:
         """The `Scenario` value of a checked TOML value: a Python value of the kind for a static
@@ -149,10 +154,10 @@ FIELDS: tuple[Field, ...] = (
           "unit", to="schedule_values"),
     Field("task", "lambda_schedule_times", "float", None, [0.0], "s", "lambda_d schedule times",
           "nonneg", to="schedule_times"),
-    Field("task", "gamma_deg", "float", (), 60.0, "deg", "penetration angle gamma_d",
-          to="gamma_d", convert="radians"),
+    Field("task", "gamma_deg", "float", (), 60.0, "deg", "penetration angle gamma_d", "pos",
+          to="gamma_d", convert="radians", high=90.0),
     Field("task", "psi_world_deg", "float", (), -135.0, "deg", "azimuth psi_d (world)",
-          to="psi_d_world", convert="radians"),
+          to="psi_d_world", convert="radians", low=-360.0, high=360.0),
     # control: the RCM law's gains (RCMGains) and structure (ControlOptions)
     Field("control", "K_rcm", "float", (3,), _T["K_rcm"], "1/s", "K_rcm", "nonneg",
           to="gains.K_rcm"),
@@ -179,13 +184,14 @@ FIELDS: tuple[Field, ...] = (
     # observer: the momentum observer's gains (eq. 4.10)
     Field("observer", "K_0", "float", (7,), _T["K_0"], "1/s", "K_0", "pos", to="K_0"),
     # timing: the program's step, length and logging stride; metrics start at settle_time
-    Field("timing", "dt", "float", (), 1e-3, "s", "time step", "pos", to="dt", static=True),
+    Field("timing", "dt", "float", (), 1e-3, "s", "time step", "pos", to="dt", static=True,
+          high=0.1),
     Field("timing", "substeps", "int", (), 1, "-", "physics substeps", "pos",
-          to="n_substeps", static=True),
+          to="n_substeps", static=True, high=1000),
     Field("timing", "duration", "float", (), 10.0, "s", "duration", "pos", to="duration",
-          static=True),
+          static=True, high=1e6),
     Field("timing", "log_every", "int", (), 10, "steps", "log stride", "pos",
-          to="log_every", static=True),
+          to="log_every", static=True, high=1e9),
     Field("timing", "settle_time", "float", (), 2.0, "s", "settle time", "nonneg",
           to="settle_time"),
     # force: the external force at the RCM point; the keys together build one ForceProfile
@@ -224,11 +230,11 @@ FIELDS: tuple[Field, ...] = (
           to="reaction_period"),
     # sensing: encoder noise and the velocity estimate
     Field("sensing", "noise_std", "float", (), 0.0, "rad", "encoder noise std", "nonneg",
-          to="noise_std"),
+          to="noise_std", high=1.0),
     Field("sensing", "velocity", "str", (), "true", "", "velocity estimate",
           ("true", "difference"), to="velocity", static=True),
     Field("sensing", "seed", "int", (), 0, "-", "noise seed", "nonneg", to="seed",
-          dtype="uint32"),
+          dtype="uint32", high=2**32 - 1),
     # mismatch: the simulated arm against the controller's model
     Field("mismatch", "mass_scale", "float", (7,), [1.0] * 7, "-", "link mass scale", "pos",
           to="mass_scale"),
@@ -257,7 +263,7 @@ def field(name: str, where: str = "scenario") -> Field:
     """The Field of "section.key"; ValueError naming `where`, the key and the known ones."""
     section, _, key = name.partition(".")
     if section not in SECTIONS or key not in SECTIONS[section]:
-        raise ValueError(
+        raise InputError(
             f"{where}: unknown scenario field {name!r}; expected one of {sorted(FIELD_NAMES)}"
         )
     return SECTIONS[section][key]
@@ -271,43 +277,63 @@ def label(name: str) -> str:
     return f.label if f is not None else name
 
 
-def check_value(where: str, value: Any, kind: str, shape, check) -> Any:
+MAX_LIST = 1000  # entries of a list of free length (a lambda_d schedule)
+
+
+def check_value(where: str, value: Any, kind: str, shape, check, high=None, low=None) -> Any:
     """`value` if it is of `kind` ("float", "int", "str", "bool") and `shape` (() a number,
-    (n,) n numbers, None a list of any length) and passes `check` (see `Field`); else ValueError
-    that starts with `where` and says what was expected."""
+    (n,) n numbers, None a non-empty list of at most `MAX_LIST`), passes `check` (see `Field`)
+    and lies in [`low`, `high`] (where given); else an `InputError` (a ValueError) that starts with
+    `where` and says what was expected."""
     if kind == "str":
         if not isinstance(value, str):
-            raise ValueError(f"{where}: expected a string, got {type(value).__name__}")
+            raise InputError(f"{where}: expected a string, got {type(value).__name__}")
         if isinstance(check, tuple) and value not in check:
-            raise ValueError(f"{where}: expected one of {list(check)}, got {value!r}")
+            raise InputError(f"{where}: expected one of {list(check)}, got {shown(value)}")
         return value
     if kind == "bool":
         if not isinstance(value, bool):
-            raise ValueError(f"{where}: expected true or false, got {value!r}")
+            raise InputError(f"{where}: expected true or false, got {shown(value)}")
         return value
     if kind == "int" and (isinstance(value, bool) or not isinstance(value, int)):
-        raise ValueError(f"{where}: expected an integer, got {value!r}")
+        raise InputError(f"{where}: expected an integer, got {shown(value)}")
     flat = value if isinstance(value, list) else [value]
     for v in flat:
         if isinstance(v, bool) or not isinstance(v, int | float):
-            raise ValueError(f"{where}: expected numbers, got {value!r}")
-    arr = np.asarray(value, dtype=np.float64)
-    if shape is not None and arr.shape != shape:
+            raise InputError(f"{where}: expected numbers, got {shown(value)}")
+    if shape is None and not isinstance(value, list):
+        raise InputError(f"{where}: expected a list of numbers, got {shown(value)}")
+    if shape is None and not 1 <= len(value) <= MAX_LIST:
+        raise InputError(
+            f"{where}: expected a list of 1 to {MAX_LIST} numbers, got {len(value)} entries"
+        )
+    if shape is not None and (np.shape(value) if isinstance(value, list) else ()) != shape:
         want = "a number" if shape == () else f"a list of {shape[0]} numbers"
-        raise ValueError(f"{where}: expected {want}, got {value!r}")
-    if shape is None and arr.ndim != 1:
-        raise ValueError(f"{where}: expected a list of numbers, got {value!r}")
+        raise InputError(f"{where}: expected {want}, got {shown(value)}")
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except OverflowError:
+        raise InputError(f"{where}: values must be finite, got {shown(value)}") from None
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{where}: values must be finite, got {value!r}")
+        raise InputError(f"{where}: values must be finite, got {shown(value)}")
     if check == "nonneg" and np.any(arr < 0):
-        raise ValueError(f"{where}: expected values >= 0, got {value!r}")
+        raise InputError(f"{where}: expected values >= 0, got {shown(value)}")
     if check == "pos" and np.any(arr <= 0):
-        raise ValueError(f"{where}: expected values > 0, got {value!r}")
+        raise InputError(f"{where}: expected values > 0, got {shown(value)}")
     if check == "unit" and np.any((arr < 0) | (arr > 1)):
-        raise ValueError(f"{where}: lambda must lie in [0, 1], got {value!r}")
+        raise InputError(f"{where}: lambda must lie in [0, 1], got {shown(value)}")
     if check == "unitvec" and not np.isclose(np.linalg.norm(arr), 1.0, atol=1e-6):
-        raise ValueError(f"{where}: expected a unit vector, got {value!r}")
+        raise InputError(f"{where}: expected a unit vector, got {shown(value)}")
+    if high is not None and np.any(arr > high):
+        raise InputError(f"{where}: expected values <= {_bound(high)}, got {shown(value)}")
+    if low is not None and np.any(arr < low):
+        raise InputError(f"{where}: expected values >= {_bound(low)}, got {shown(value)}")
     return value
+
+
+def _bound(x) -> str:
+    """A bound as a message shows it: an integer exactly (4294967295), else with %g."""
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e16 else f"{x:g}"
 
 
 def check_keys(doc: dict, source: str) -> None:
@@ -315,14 +341,14 @@ def check_keys(doc: dict, source: str) -> None:
     the schema does not know, or a section that is not a table. Values are not checked."""
     for section, body in doc.items():
         if section not in SECTIONS:
-            raise ValueError(
+            raise InputError(
                 f"{source}: unknown section [{section}]; expected one of {sorted(SECTIONS)}"
             )
         if not isinstance(body, dict):
-            raise ValueError(f"{source}: [{section}] must be a table")
+            raise InputError(f"{source}: [{section}] must be a table, got {shown(body)}")
         for key in body:
             if key not in SECTIONS[section]:
-                raise ValueError(
+                raise InputError(
                     f"{source}: unknown key {section}.{key}; "
                     f"expected one of {sorted(SECTIONS[section])}"
                 )

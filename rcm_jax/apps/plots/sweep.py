@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from rcm_jax.apps.plots.common import plt, save_figure
-from rcm_jax.apps.sweep import read_table, store_sweep
+from rcm_jax.apps.sweep import store_sweep
+from rcm_jax.apps.sweep.store import read_table_text
 from rcm_jax.loop import schema
 
 
@@ -64,7 +65,7 @@ def heatmap(path, header, rows, spec, sweep):
     fig.colorbar(mesh, ax=ax, label=spec["metric"])
     bad = np.argwhere(~np.isfinite(Z))
     if len(bad):
-        ax.plot([xs[j] for _, j in bad], [ys[i] for i, _ in bad], "rx", label="diverged")
+        ax.plot([xs[j] for _, j in bad], [ys[i] for i, _ in bad], "rx", label="diverged or no data")
     if "overlay" in spec:
         fx, fy = spec["x"], spec["y"]
         if {fx, fy} != {"force.frequency", "observer.K_0"}:
@@ -135,9 +136,7 @@ def plot_store(out: str | Path, log=print) -> list[Path]:
     sweep = store_sweep(out)
     if not (out / "members.csv").exists():
         raise FileNotFoundError(f"{out}: no members.csv yet (run the sweep first)")
-    header, rows = read_table(out / "members.csv")
-    if not rows:
-        raise ValueError(f"{out}/members.csv: no rows")
+    header, rows = _checked_table(out / "members.csv", sweep)
     paths = []
     specs = sweep.plots or tuple(
         {"kind": "line", "x": a.field, "metric": "estimation_rms_rel"} for a in sweep.axes[:1]
@@ -154,13 +153,51 @@ def plot_store(out: str | Path, log=print) -> list[Path]:
     return paths
 
 
+def _checked_table(path: Path, sweep) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) of a store's members.csv, or an InputError naming the file: it must be
+    text with the columns of `sweep`, one row per member so far, every varied value and metric a
+    number."""
+    from rcm_jax.apps.sweep import metric_columns
+    from rcm_jax.loop.inputs import InputError, read_text
+
+    text = read_text(path, str(path))
+    header, rows = read_table_text(text)
+    want = ["index", *(a.field for a in sweep.axes), "seed", *metric_columns()]
+    fix = "run the sweep again to rebuild it from the chunks"
+    if header != want:
+        raise InputError(f"{path}: damaged (its columns are not the sweep's); {fix}")
+    if not rows:
+        raise InputError(f"{path}: no rows; {fix}")
+    for i, r in enumerate(rows):
+        if len(r) != len(want):
+            raise InputError(f"{path}: damaged (row {i + 1} has {len(r)} cells); {fix}")
+        try:
+            for cell in r[:-1]:
+                [float(x) for x in cell.split(";")]
+        except ValueError:
+            raise InputError(f"{path}: damaged (row {i + 1} holds a non-number); {fix}") from None
+    return header, rows
+
+
 def _traces(path, arrays, header, rows):
     """f_ext and f_hat (x component) of up to four members spread over the sweep."""
-    with np.load(arrays) as z:
-        t = z["t"]
-        have = [k for k in ("f_ext", "f_hat") if k in z.files]
-        data = {k: z[k] for k in have}
-        index = z["index"]
+    import zipfile
+
+    from rcm_jax.apps.files import is_regular_file
+    from rcm_jax.loop.inputs import InputError
+
+    try:
+        if not is_regular_file(arrays):
+            raise OSError("not a regular file")
+        with np.load(arrays, allow_pickle=False) as z:
+            t = z["t"]
+            have = [k for k in ("f_ext", "f_hat") if k in z.files]
+            data = {k: z[k] for k in have}
+            index = z["index"]
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as err:
+        raise InputError(
+            f"{arrays}: damaged ({type(err).__name__}); run the sweep again to rebuild it"
+        ) from None
     fig, ax = plt.subplots(figsize=(7, 3.6))
     pick = np.unique(np.linspace(0, len(index) - 1, min(4, len(index))).round().astype(int))
     for j in pick:

@@ -38,9 +38,11 @@ each member's seeds derive from its index alone.
 
 Store (`results/<name>/`): `sweep.toml` (the file as run), `meta.json` (file hash, versions,
 device, git revision, seed, progress), `chunks/chunk_NNNNN.npz` (written atomically, one per
-completed chunk), and, rebuilt from the chunks after each one, `members.csv` (one row per member:
-index, varied values, every metric, diverged) and at the end `arrays.npz` (traces). A rerun skips
-completed chunks and refuses a store made by a different sweep file or by other code.
+completed chunk, each with its own provenance and checksum), and, rebuilt from the chunks after
+each one, `members.csv` (one row per member: index, varied values, every metric, diverged) and at
+the end `arrays.npz` (traces). A rerun locks the store, skips the chunks it can trust, sets
+damaged ones aside to recompute them, rebuilds meta.json from the chunks, and refuses a store
+made by a different sweep file or by other code (the rules: `rcm_jax.apps.sweep.store`).
 
 Modules, one idea each: `spec` (the sweep file and its parameter points), `members` (seeds and
 member scenarios), `execute` (the compiled chunk program and its sharding), `store` (the result

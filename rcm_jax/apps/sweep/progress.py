@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 import time
 
+from rcm_jax.apps.progress import drew
+
 
 class Progress:
     """`sweep [#####.....] 3/8 chunks  768/2048 members  1.2e+06 env-steps/s  ETA 32 s`.
@@ -40,11 +42,11 @@ class Progress:
         per = self.run_s / self.timed_chunks if self.timed_chunks else float("nan")
         eta = left * per
         members = min(self.done * self.chunk, self.n_chunks * self.chunk)
-        self.stream.write(
+        drew(
+            self.stream,
             f"\r{self.name} [{'#' * n}{'.' * (self.width - n)}] {self.done}/{self.n_chunks} chunks"
-            f"  {members} members  {rate:.3g} env-steps/s  ETA {eta:.0f} s   "
+            f"  {members} members  {rate:.3g} env-steps/s  ETA {eta:.0f} s   ",
         )
-        self.stream.flush()
 
     def chunk_done(self, wall: float, first_of_call: bool):
         self.done += 1
@@ -55,7 +57,7 @@ class Progress:
             self.timed_chunks += 1
         self.draw(force=True)
         if self.done == self.n_chunks:
-            self.stream.write("\n")
+            drew(self.stream, "\n")
 
     @property
     def env_steps_per_s(self) -> float | None:

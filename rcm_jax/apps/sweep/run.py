@@ -1,24 +1,28 @@
 """`run_sweep`: run (or resume) a sweep into its result store, chunk by chunk.
 
-The loop: read or start the store's meta.json, skip the chunks already on disk, build each
-remaining chunk's member scenarios, run it as one compiled call, write its chunk file and the
-rebuilt members.csv, and at the end arrays.npz. Only the primary process (index 0) writes.
+The loop: lock the store, read or rebuild its meta.json, trust the chunks on disk that carry
+this sweep's provenance (setting damaged ones aside), build each remaining chunk's member
+scenarios, run it as one compiled call, write its chunk file and the rebuilt members.csv, and at
+the end arrays.npz. Only the primary process (index 0) writes.
 """
 
 from __future__ import annotations
 
-import json
+import contextlib
 import math
 import time
 from pathlib import Path
 
 import jax
 
+from rcm_jax.apps.files import atomic_write, check_output_dir, store_lock
+from rcm_jax.apps.runtime import RunInterruptedError
 from rcm_jax.apps.sweep import execute, store
 from rcm_jax.apps.sweep.members import member_scenario, member_seeds
 from rcm_jax.apps.sweep.progress import Progress
 from rcm_jax.apps.sweep.spec import Sweep, points
 from rcm_jax.loop import progress
+from rcm_jax.loop.inputs import InputError
 
 
 def run_sweep(
@@ -32,39 +36,49 @@ def run_sweep(
 ) -> dict:
     """Run (or resume) `sweep` into `out` (default results/<name>). Returns a summary dict.
 
-    `max_chunks` stops after that many chunks of this call (a stand-in for an interruption).
+    The store is locked for the call (`rcm_jax.apps.files.store_lock`); its chunks are checked
+    and its meta.json rebuilt before anything runs (`rcm_jax.apps.sweep.store`). `max_chunks`
+    stops after that many chunks of this call (a stand-in for an interruption). Ctrl-C raises
+    `rcm_jax.apps.runtime.RunInterruptedError`, saying what was kept.
     """
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+        raise InputError(f"--chunk: expected an integer >= 1, got {chunk!r}")
+    if max_chunks is not None and (
+        isinstance(max_chunks, bool) or not isinstance(max_chunks, int) or max_chunks < 0
+    ):
+        raise InputError(f"--max-chunks: expected an integer >= 0, got {max_chunks!r}")
     if sweep.distributed:
         jax.distributed.initialize()
-    out = Path(out) if out is not None else Path("results") / sweep.name
-    n_dev = n_devices or jax.device_count()
+    out = check_output_dir(out if out is not None else Path("results") / sweep.name)
     primary = jax.process_index() == 0
+    lock = store_lock(out, "sweep store") if primary else contextlib.nullcontext()
+    with lock:
+        return _run_locked(sweep, out, chunk, max_chunks, n_devices, log, stream, primary)
+
+
+def _run_locked(sweep, out, chunk, max_chunks, n_devices, log, stream, primary) -> dict:
+    n_dev = n_devices or jax.device_count()
     meta_path = out / "meta.json"
-    if meta_path.exists():
-        meta = json.loads(meta_path.read_text())
-        size = store.check_resumable(out, meta, sweep, chunk)
-    else:
-        size = chunk or execute.default_chunk(sweep, n_dev)
-        meta = None
+    meta = store.read_meta(out, log=log)
+    size = store.check_resumable(out, meta, sweep, chunk) if meta is not None else chunk
+    size, trusted = store.scan_chunks(out, sweep, size, log=log)
+    if size is None:
+        size = execute.default_chunk(sweep, n_dev)
     n = sweep.n_members
     n_chunks = math.ceil(n / size)
-    if primary:
-        (out / "chunks").mkdir(parents=True, exist_ok=True)
-        (out / "sweep.toml").write_text(sweep.text)
-        if sweep.gains_text is not None:
-            (out / "gains.toml").write_text(sweep.gains_text)
-    done = store.done_chunks(out, n_chunks)
-    if meta is None:
-        meta = store.new_meta(sweep, size, n_chunks)
+    meta = store.rebuilt_meta(meta, sweep, size, n_chunks, trusted)
     pts = points(sweep)
     tim = sweep.base["timing"]
     n_steps = round(tim["duration"] / tim["dt"])
     run = store.run_record(n_dev)
     meta["runs"].append(run)
     if primary:  # the chunk size is on disk before any chunk is: a resume reads the same one
+        (out / "chunks").mkdir(parents=True, exist_ok=True)
+        atomic_write(out / "sweep.toml", sweep.text)
+        if sweep.gains_text is not None:
+            atomic_write(out / "gains.toml", sweep.gains_text)
         store.write_meta(meta_path, meta)
-    for ci in sorted(done):
-        store.check_chunk(out, ci, size, n)
+    done = set(trusted)
     inputs = execute.chunk_inputs(sweep, size, n_dev)
     trace_t = inputs.trace_idx * tim["dt"] * tim["log_every"]
     bar = Progress(sweep.name, n_chunks, len(done), size, n_steps, stream=stream)
@@ -90,8 +104,10 @@ def run_sweep(
             m, kept = execute.run_chunk(inputs, members)
             if primary:
                 arrays = store.chunk_arrays(idx, seeds, m, kept, trace_t)
-                store.save_npz(store.chunk_path(out, ci), arrays)
-                store.write_table(sweep, out, n_chunks)
+                prov = store.chunk_provenance(sweep, ci, size, run["id"])
+                store.save_chunk(store.chunk_path(out, ci), arrays, prov)
+                done.add(ci)
+                store.write_table(sweep, out, done)
             bar.chunk_done(time.perf_counter() - t0, first)
             first = False
             ran += 1
@@ -99,20 +115,31 @@ def run_sweep(
             run["wall_s"] = time.perf_counter() - t_call
             if primary:
                 meta["updated"] = store.now()
+                meta["done_chunks"] = sorted(done)
                 store.write_meta(meta_path, meta)
+    except KeyboardInterrupt:
+        raise RunInterruptedError(
+            f"sweep {sweep.name}: interrupted; {len(done)} of {n_chunks} chunks are kept in {out}; "
+            "run the same command again to resume"
+        ) from None
     finally:
         progress.set_reporter(None)
-    complete = len(store.done_chunks(out, n_chunks)) == n_chunks
+    complete = len(done) == n_chunks
     if primary:
         meta["complete"] = complete
         if bar.env_steps_per_s is not None:
             run["env_steps_per_s"] = bar.env_steps_per_s
         store.write_meta(meta_path, meta)
+        if done:  # rebuilt from the chunks: a deleted or edited members.csv is repaired
+            store.write_table(sweep, out, done)
         if complete:
-            store.write_arrays(out, n_chunks)
-    n_done = len(store.done_chunks(out, n_chunks))
+            store.write_arrays(out, done)
     log(
-        f"sweep {sweep.name}: {n_done}/{n_chunks} chunks in {out}"
+        f"sweep {sweep.name}: {len(done)}/{n_chunks} chunks in {out}"
         + ("" if complete else " (incomplete: run again to resume)")
     )
+    if primary and done:
+        note = store.summary_note(out, done)
+        if note:
+            log(f"sweep {sweep.name}: {note}")
     return dict(out=out, complete=complete, chunks=n_chunks, ran=ran, chunk=size, run=run)

@@ -12,14 +12,16 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
+import re
 from pathlib import Path
 
 import numpy as np
 
-from rcm_jax.apps.sweep.members import member_config, point_uniforms
-from rcm_jax.loop import metrics, schema, sim
-from rcm_jax.loop.scenario import load_fragment, merge_config, validate
+from rcm_jax.apps.sweep.members import field_value, member_config, point_uniforms
+from rcm_jax.loop import budget, metrics, schema, sim
+from rcm_jax.loop.budget import DEFAULT_LIMITS, Limits
+from rcm_jax.loop.inputs import InputError, parse_toml, read_text, shown
+from rcm_jax.loop.scenario import check_reach, load_fragment, merge_config, validate
 
 # fields that change the compiled program: one value per sweep (static, or of free length)
 STATIC_FIELDS = schema.PROGRAM_FIELDS
@@ -39,6 +41,10 @@ _SWEEP_KEYS = {
     "trace_points": int,
     "distributed": bool,
 }
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")  # a store's folder name under results/
+MAX_TRACE_POINTS = 100_000
+# the fields that the reachability check couples (every other check reads one field at a time)
+REACH_FIELDS = ("task.trocar_world", "task.lambda0", "task.gamma_deg")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +58,11 @@ class Axis:
     high: float | None = None
     n: int | None = None
     scale: str = "linear"
+
+    @property
+    def count(self) -> int:
+        """Points on this axis in grid or list mode (without building them)."""
+        return len(self.values) if self.values is not None else int(self.n or 0)
 
     def grid(self) -> list:
         if self.values is not None:
@@ -95,7 +106,7 @@ class Sweep:
     @property
     def n_points(self) -> int:
         if self.mode == "grid":
-            return math.prod(len(a.grid()) for a in self.axes)
+            return math.prod(a.count for a in self.axes)
         if self.mode == "list":
             return len(self.axes[0].values)
         return self.samples
@@ -138,30 +149,30 @@ def _parse_axis(field: str, spec, source: str, mode: str) -> Axis:
     where = f"{source}: vary.{field}"
     schema.field(field, where)
     if field in STATIC_FIELDS:
-        raise ValueError(
+        raise InputError(
             f"{where}: {field} is fixed for a whole sweep (it changes the compiled program); "
             "run one sweep per value"
         )
     if field == "sensing.seed":
-        raise ValueError(f"{where}: seeds come from sweep.seed and the member index; vary repeat")
+        raise InputError(f"{where}: seeds come from sweep.seed and the member index; vary repeat")
     if not isinstance(spec, dict):
-        raise ValueError(f"{where}: expected a table with values = [...] or range = [lo, hi]")
+        raise InputError(f"{where}: expected a table with values = [...] or range = [lo, hi]")
     unknown = set(spec) - {"values", "range", "n", "scale"}
     if unknown:
-        raise ValueError(
+        raise InputError(
             f"{where}: unknown key(s) {sorted(unknown)}; expected values, range, n, scale"
         )
     if ("values" in spec) == ("range" in spec):
-        raise ValueError(f"{where}: give exactly one of values = [...] or range = [lo, hi]")
+        raise InputError(f"{where}: give exactly one of values = [...] or range = [lo, hi]")
     scale = spec.get("scale", "linear")
     if scale not in ("linear", "log"):
-        raise ValueError(f"{where}.scale: expected 'linear' or 'log', got {scale!r}")
+        raise InputError(f"{where}.scale: expected 'linear' or 'log', got {scale!r}")
     if "values" in spec:
         values = spec["values"]
         if not isinstance(values, list) or not values:
-            raise ValueError(f"{where}.values: expected a non-empty list, got {values!r}")
+            raise InputError(f"{where}.values: expected a non-empty list, got {shown(values)}")
         if "n" in spec:
-            raise ValueError(f"{where}.n: only with range (values sets the count)")
+            raise InputError(f"{where}.n: only with range (values sets the count)")
         return Axis(field, tuple(values), scale=scale)
     rng = spec["range"]
     if (
@@ -170,95 +181,187 @@ def _parse_axis(field: str, spec, source: str, mode: str) -> Axis:
         or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in rng)
         or not all(math.isfinite(v) for v in rng)
     ):
-        raise ValueError(f"{where}.range: expected [low, high] numbers, got {rng!r}")
+        raise InputError(f"{where}.range: expected [low, high] finite numbers, got {shown(rng)}")
     low, high = float(rng[0]), float(rng[1])
     if not high > low:
-        raise ValueError(f"{where}.range: empty range {rng!r}; expected low < high")
+        raise InputError(f"{where}.range: empty range {rng!r}; expected low < high")
     if scale == "log" and low <= 0:
-        raise ValueError(f"{where}.range: a log scale needs low > 0, got {rng!r}")
+        raise InputError(f"{where}.range: a log scale needs low > 0, got {rng!r}")
     n = spec.get("n")
     if mode == "random":
         if n is not None:
-            raise ValueError(f"{where}.n: random mode draws sweep.samples points; drop n")
+            raise InputError(f"{where}.n: random mode draws sweep.samples points; drop n")
     elif mode == "list":
-        raise ValueError(f"{where}: list mode needs values = [...], not range")
+        raise InputError(f"{where}: list mode needs values = [...], not range")
     else:
         if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-            raise ValueError(f"{where}.n: expected an integer >= 1 with range, got {n!r}")
+            raise InputError(f"{where}.n: expected an integer >= 1 with range, got {shown(n)}")
     return Axis(field, None, low, high, n, scale)
 
 
-def _check_sweep_table(sw: dict, source: str) -> None:
+def _check_sweep_table(sw, source: str, limits: Limits) -> None:
+    if not isinstance(sw, dict):
+        raise InputError(f"{source}: [sweep] must be a table, got {shown(sw)}")
     for key, value in sw.items():
         if key not in _SWEEP_KEYS:
-            raise ValueError(
+            raise InputError(
                 f"{source}: unknown key sweep.{key}; expected one of {sorted(_SWEEP_KEYS)}"
             )
         want = _SWEEP_KEYS[key]
         if isinstance(value, bool) and want is not bool or not isinstance(value, want):
-            raise ValueError(
+            raise InputError(
                 f"{source}: sweep.{key}: expected {getattr(want, '__name__', 'a number')}, "
-                f"got {value!r}"
+                f"got {shown(value)}"
             )
     mode = sw.get("mode", "grid")
     if mode not in ("grid", "random", "list"):
-        raise ValueError(f"{source}: sweep.mode: expected grid, random or list, got {mode!r}")
+        raise InputError(f"{source}: sweep.mode: expected grid, random or list, got {shown(mode)}")
+    if "name" in sw and not NAME.fullmatch(sw["name"]):
+        raise InputError(
+            f"{source}: sweep.name: expected a folder name of letters, digits, '_', '-' and '.' "
+            f"(no '/', not starting with '.'), got {shown(sw['name'])}; the store is "
+            "results/<name> unless --out says otherwise"
+        )
     for key in ("samples", "repeat", "trace_points"):
         if key in sw and sw[key] < 1:
-            raise ValueError(f"{source}: sweep.{key}: expected an integer >= 1, got {sw[key]}")
+            raise InputError(f"{source}: sweep.{key}: expected an integer >= 1, got {sw[key]}")
+    for key in ("samples", "repeat"):
+        if key in sw and sw[key] > limits.max_members:
+            raise InputError(
+                f"{source}: sweep.{key} = {sw[key]:.3g} is above the limit of "
+                f"{limits.max_members:.3g} members (raise it with --max-members)"
+            )
+    if sw.get("trace_points", 1) > MAX_TRACE_POINTS:
+        raise InputError(
+            f"{source}: sweep.trace_points: expected at most {MAX_TRACE_POINTS}, "
+            f"got {sw['trace_points']}"
+        )
     for key in ("seed", "chunk"):
         if key in sw and sw[key] < 0:
-            raise ValueError(f"{source}: sweep.{key}: expected an integer >= 0, got {sw[key]}")
-    if "memory_mb" in sw and not sw["memory_mb"] > 0:
-        raise ValueError(f"{source}: sweep.memory_mb: expected a number > 0, got {sw['memory_mb']}")
+            raise InputError(f"{source}: sweep.{key}: expected an integer >= 0, got {sw[key]}")
+    if sw.get("seed", 0) > 2**31 - 1:
+        raise InputError(f"{source}: sweep.seed: expected an integer < 2**31, got {sw['seed']}")
+    if "memory_mb" in sw and not (math.isfinite(sw["memory_mb"]) and sw["memory_mb"] > 0):
+        raise InputError(
+            f"{source}: sweep.memory_mb: expected a finite number > 0, got {sw['memory_mb']}"
+        )
     if mode == "random" and "samples" not in sw:
-        raise ValueError(f"{source}: sweep.samples: random mode needs the number of points")
+        raise InputError(f"{source}: sweep.samples: random mode needs the number of points")
     if mode != "random" and "samples" in sw:
-        raise ValueError(f"{source}: sweep.samples: only for mode = 'random'")
+        raise InputError(f"{source}: sweep.samples: only for mode = 'random'")
     for tr in sw.get("traces", ["f_ext", "f_hat"]):
-        if tr not in TRACE_FIELDS:
-            raise ValueError(
-                f"{source}: sweep.traces: unknown {tr!r}; expected from {list(TRACE_FIELDS)}"
+        if not isinstance(tr, str) or tr not in TRACE_FIELDS:
+            raise InputError(
+                f"{source}: sweep.traces: unknown {shown(tr)}; expected from {list(TRACE_FIELDS)}"
             )
 
 
+def _check_members(sweep: Sweep, pts: list[dict], source: str, limits: Limits) -> None:
+    """Every member's scenario passes validation, checked in time linear in the axes: each
+    value of each axis alone in the base (in random mode a range's two ends: every check of
+    one field is monotone in it), then the reachability check, the one check that couples
+    fields, for each distinct combination of the varied fields it reads."""
+    base = sweep.base
+    for a in sweep.axes:
+        if a.values is not None:
+            values = a.values
+        elif sweep.mode == "random":
+            values = (a.low, a.high)
+        else:
+            values = a.grid()
+        seen = set()
+        for v in values:
+            key = json.dumps(v, default=str)
+            if key in seen:
+                continue
+            seen.add(key)
+            try:
+                validate(member_config(base, {a.field: v}), "scenario", limits)
+            except ValueError as err:
+                i = next((i for i, p in enumerate(pts) if p[a.field] == v), None)
+                who = f"member {i} ({a.field} = {v!r})" if i is not None else f"{a.field} = {v!r}"
+                raise InputError(f"{source}: {who}: {err}") from None
+    coupled = [f for f in REACH_FIELDS if any(a.field == f for a in sweep.axes)]
+    if len(coupled) < 2:
+        return  # a single varied reach field was checked value by value above
+    task0 = base["task"]
+    seen = set()
+    for i, p in enumerate(pts):
+        key = json.dumps([p[f] for f in coupled], default=str)
+        if key in seen:
+            continue
+        seen.add(key)
+        task = dict(task0)
+        for f in coupled:
+            task[f.partition(".")[2]] = field_value(f, p[f])
+        try:
+            check_reach(task, "scenario")
+        except ValueError as err:
+            shown_point = ", ".join(f"{k} = {v!r}" for k, v in p.items())
+            raise InputError(f"{source}: member {i} ({shown_point}): {err}") from None
+
+
+def sweep_size(sweep: Sweep) -> budget.RunSize:
+    """The sweep's estimated size: every member's physics steps; the store's bytes (each
+    member's metrics and kept traces, in the chunk files and again in arrays.npz, and a row of
+    members.csv)."""
+    tim = sweep.base["timing"]
+    samples = min(sweep.trace_points, max(1, int(budget.control_steps(tim) // tim["log_every"])))
+    per_trace = {"t": 1, "lam": 1, "lambda_d": 1, "e_rcm": 1, "e_task": 1, "diverged": 1}
+    per_trace.update({"q": 7, "qd": 7, "tau_ext": 7, "residual": 7, "tau_cmd": 7})
+    per_trace["wrench_hat"] = 6
+    words = sum(per_trace.get(t, 3) for t in sweep.traces) * samples + 2 * len(METRIC_FIELDS)
+    kept = 2 * words * budget.WORD_BYTES + 400  # chunks + arrays.npz, and the CSV row
+    return budget.scenario_size(sweep.base, sweep.n_members, kept_bytes=kept)
+
+
 def load_sweep(
-    path: str | Path | None = None, text: str | None = None, name=None, gains=None
+    path: str | Path | None = None,
+    text: str | None = None,
+    name=None,
+    gains=None,
+    limits: Limits = DEFAULT_LIMITS,
 ) -> Sweep:
-    """Read and check a sweep file; every error names the entry. Nothing is simulated.
+    """Read and check a sweep file; every error (an `InputError`) names the file and the
+    entry. Nothing is simulated, and nothing is allocated before the sweep's size (members,
+    physics steps, bytes of its store) is checked against `limits`.
 
     `gains`: a scenario fragment file (e.g. `rcm-jax tune`'s tuned_gains.toml) merged into the
     base scenario; it is part of the sweep's hash and is stored with the results."""
     source = str(path) if path is not None else "sweep"
     if text is None:
-        text = Path(path).read_text()
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{source}: not valid TOML: {err}") from err
+        text = read_text(path)
+    doc = parse_toml(text, source)
     gains_text = None
     if gains is not None:
-        fragment = load_fragment(gains)
-        gains_text = Path(gains).read_text()
+        fragment = load_fragment(gains, source=f"--gains {gains}")
+        gains_text = read_text(gains, f"--gains {gains}")
+        if not isinstance(doc.get("scenario", {}), dict):
+            raise InputError(f"{source}: [scenario] must be a table")
         doc = dict(doc, scenario=merge_config(doc.get("scenario", {}), fragment))
     for section in doc:
         if section not in ("sweep", "scenario", "vary", "plot"):
-            raise ValueError(
+            raise InputError(
                 f"{source}: unknown section [{section}]; expected sweep, scenario, vary, plot"
             )
     sw = doc.get("sweep", {})
-    _check_sweep_table(sw, source)
+    _check_sweep_table(sw, source, limits)
     mode = sw.get("mode", "grid")
-    base = validate(doc.get("scenario", {}), f"{source} [scenario]")
+    base = validate(doc.get("scenario", {}), f"{source} [scenario]", limits)
     vary = doc.get("vary", {})
     if not isinstance(vary, dict) or not vary:
-        raise ValueError(f"{source}: [vary] must name at least one scenario field to vary")
+        raise InputError(f"{source}: [vary] must name at least one scenario field to vary")
     axes = tuple(_parse_axis(f, spec, source, mode) for f, spec in vary.items())
     if mode == "list":
         lengths = {a.field: len(a.values) for a in axes}
         if len(set(lengths.values())) > 1:
-            raise ValueError(f"{source}: list mode needs equally long vary.*.values, got {lengths}")
-    plots = tuple(doc.get("plot", []))
+            raise InputError(f"{source}: list mode needs equally long vary.*.values, got {lengths}")
+    plots = doc.get("plot", [])
+    if not isinstance(plots, list):
+        raise InputError(
+            f"{source}: plot must be an array of tables ([[plot]]), got {shown(plots)}"
+        )
+    plots = tuple(plots)
     fields = {a.field for a in axes}
     for i, p in enumerate(plots):
         _check_plot(p, fields, f"{source}: plot[{i}]")
@@ -282,38 +385,40 @@ def load_sweep(
         gains_text=gains_text,
     )
     if sweep.n_members < 1:
-        raise ValueError(f"{source}: the sweep has no members")
+        raise InputError(f"{source}: the sweep has no members")
+    # its size, before a single member is built
+    sweep_size(sweep).check(limits, source, "the sweep")
     # every member's scenario is checked now, before anything runs
-    for i, point in enumerate(points(sweep)):
-        try:
-            validate(member_config(base, point), "scenario")
-        except ValueError as err:
-            shown = ", ".join(f"{k} = {v!r}" for k, v in point.items())
-            raise ValueError(f"{source}: member {i} ({shown}): {err}") from None
+    _check_members(sweep, points(sweep), source, limits)
     return sweep
 
 
 def _check_plot(p: dict, fields: set, where: str):
     if not isinstance(p, dict):
-        raise ValueError(f"{where}: expected a table")
+        raise InputError(f"{where}: expected a table, got {shown(p)}")
     kind = p.get("kind")
     if kind not in PLOT_KINDS:
-        raise ValueError(f"{where}.kind: expected one of {list(PLOT_KINDS)}, got {kind!r}")
+        raise InputError(f"{where}.kind: expected one of {list(PLOT_KINDS)}, got {kind!r}")
     known = {"kind", "x", "y", "metric", "group", "overlay", "log_x", "log_y", "title"}
     if set(p) - known:
-        raise ValueError(f"{where}: unknown key(s) {sorted(set(p) - known)}")
+        raise InputError(f"{where}: unknown key(s) {sorted(set(p) - known)}")
     need = ("x", "y") if kind == "heatmap" else ("x",)
     for k in need:
-        if p.get(k) not in fields:
-            raise ValueError(
+        if not isinstance(p.get(k), str) or p.get(k) not in fields:
+            raise InputError(
                 f"{where}.{k}: expected a varied field {sorted(fields)}, got {p.get(k)!r}"
             )
-    if "group" in p and p["group"] not in fields:
-        raise ValueError(
+    if "group" in p and (not isinstance(p["group"], str) or p["group"] not in fields):
+        raise InputError(
             f"{where}.group: expected a varied field {sorted(fields)}, got {p['group']!r}"
         )
     metric = p.get("metric")
-    if metric not in metric_columns():
-        raise ValueError(f"{where}.metric: expected one of {metric_columns()}, got {metric!r}")
+    if not isinstance(metric, str) or metric not in metric_columns():
+        raise InputError(f"{where}.metric: expected one of {metric_columns()}, got {metric!r}")
+    for key in ("log_x", "log_y"):
+        if key in p and not isinstance(p[key], bool):
+            raise InputError(f"{where}.{key}: expected true or false, got {shown(p[key])}")
+    if "title" in p and not isinstance(p["title"], str):
+        raise InputError(f"{where}.title: expected a string, got {shown(p['title'])}")
     if "overlay" in p and p["overlay"] not in OVERLAYS:
-        raise ValueError(f"{where}.overlay: expected one of {list(OVERLAYS)}, got {p['overlay']!r}")
+        raise InputError(f"{where}.overlay: expected one of {list(OVERLAYS)}, got {p['overlay']!r}")

@@ -3,9 +3,17 @@
 Layout of `results/<name>/`: `sweep.toml` (the file as run), `gains.toml` (a merged gains
 fragment, if any), `meta.json` (file hash, code hash, versions, device, git revision, seed,
 progress), `chunks/chunk_NNNNN.npz` (one per completed chunk: index, seed, metric_*, trace_*,
-trace_t), and, rebuilt from the chunks, `members.csv` (one row per member: index, varied values,
-seed, every metric, diverged) and, once complete, `arrays.npz` (index, t and the traces of every
-member). Every file is written atomically (`rcm_jax.apps.files.atomic_write`).
+trace_t, and its own `__provenance__` and `__checksum__`), and, rebuilt from the chunks,
+`members.csv` (one row per member: index, varied values, seed, every metric, diverged) and, once
+complete, `arrays.npz` (index, t and the traces of every member). Every file is written
+atomically (`rcm_jax.apps.files.atomic_write`).
+
+Rules (`scan_chunks`, `read_meta`, `rebuilt_meta`): a chunk is trusted on its own provenance
+(the sweep file's hash, the code's hash, its position and chunk size) and checksum, never on
+meta.json's word; a damaged chunk (truncated, empty, edited, misplaced) is named, set aside in
+`chunks/damaged/` and recomputed; a sound chunk of another sweep file or other code refuses the
+store; a damaged meta.json is set aside and meta.json is rebuilt from the chunks, whose progress
+it always recounts. `rcm_jax.apps.files.store_lock` keeps a second process out.
 """
 
 from __future__ import annotations
@@ -13,6 +21,8 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
+import secrets
 import time
 from pathlib import Path
 
@@ -20,8 +30,15 @@ import jax
 import numpy as np
 
 from rcm_jax.apps import provenance
-from rcm_jax.apps.files import atomic_write
+from rcm_jax.apps.files import (
+    DamagedFileError,
+    atomic_write,
+    load_checked_npz,
+    save_checked_npz,
+    set_aside,
+)
 from rcm_jax.apps.sweep.spec import METRIC_FIELDS, Sweep, load_sweep, metric_columns, points
+from rcm_jax.loop.inputs import InputError, read_text
 
 
 def now() -> str:
@@ -43,12 +60,28 @@ def write_meta(path: Path, meta: dict) -> None:
     atomic_write(path, (json.dumps(meta, indent=2) + "\n").encode())
 
 
+CHUNK_FORMAT = 2  # chunk files carry their provenance and a checksum
+
+
+class ForeignStoreError(ValueError):
+    """The store holds results that this sweep file and code did not make (refused: they are
+    not deleted)."""
+
+
+DamagedChunkError = DamagedFileError  # a chunk file that cannot be trusted
+PROVENANCE_KEY = "__provenance__"
+
+
+def code_hash() -> str:
+    return provenance.code_digest(*provenance.SWEEP_CODE)
+
+
 def new_meta(sweep: Sweep, chunk: int, n_chunks: int) -> dict:
     """meta.json of a new store (its runs are appended by each call of `run_sweep`)."""
     return dict(
         sweep=sweep.name,
         sweep_hash=sweep.digest,
-        code_hash=provenance.code_digest(*provenance.SWEEP_CODE),
+        code_hash=code_hash(),
         seed=sweep.seed,
         n_members=sweep.n_members,
         chunk=chunk,
@@ -60,8 +93,10 @@ def new_meta(sweep: Sweep, chunk: int, n_chunks: int) -> dict:
 
 
 def run_record(n_devices: int) -> dict:
-    """The record of one call of `run_sweep` in meta.json's runs (progress filled in later)."""
+    """The record of one call of `run_sweep` in meta.json's runs; its `id` is written into
+    every chunk the call makes, so that its `chunks_done` is recounted from the chunks."""
     return dict(
+        id=f"{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}-{secrets.token_hex(3)}",
         started=now(),
         device=f"{jax.device_count()} x {jax.devices()[0].device_kind} ({jax.default_backend()})",
         devices_used=n_devices,
@@ -73,16 +108,38 @@ def run_record(n_devices: int) -> dict:
     )
 
 
+def read_meta(out: Path, log=print) -> dict | None:
+    """meta.json of the store `out`, or None when there is none; a damaged one (not JSON, not
+    a table) is set aside with a line naming it and None comes back (it is rebuilt from the
+    chunks)."""
+    path = Path(out) / "meta.json"
+    if not (path.exists() or path.is_symlink()):
+        return None
+    try:
+        meta = json.loads(read_text(path))  # a regular UTF-8 file of at most 1 MiB
+        if not isinstance(meta, dict):
+            raise ValueError("not a table")
+        for key in ("sweep_hash", "code_hash", "chunk", "runs"):
+            if key not in meta:
+                raise ValueError(f"no {key}")
+        if not isinstance(meta["chunk"], int) or meta["chunk"] < 1:
+            raise ValueError("chunk is not a positive integer")
+    except (ValueError, UnicodeDecodeError) as err:
+        set_aside(path, f"damaged ({err})", then="it is rebuilt from the chunks", log=log)
+        return None
+    return meta
+
+
 def check_resumable(out: Path, meta: dict, sweep: Sweep, chunk: int | None) -> int:
     """The chunk size of an existing store `out` (meta.json `meta`) that `sweep` may resume;
     ValueError if it holds another sweep file's results, other code's, or another chunk size."""
     if meta.get("sweep_hash") != sweep.digest:
-        raise ValueError(
+        raise ForeignStoreError(
             f"{out}: holds results of a different sweep file (hash {meta.get('sweep_hash')}, "
             f"this file {sweep.digest}); use another --out or remove the directory"
         )
-    if meta.get("code_hash") != (this_code := provenance.code_digest(*provenance.SWEEP_CODE)):
-        raise ValueError(
+    if meta.get("code_hash") != (this_code := code_hash()):
+        raise ForeignStoreError(
             f"{out}: was computed by other rcm_jax code (code hash {meta.get('code_hash')}, "
             f"this code {this_code}); resuming would mix results of two "
             "versions: use another --out or remove the directory"
@@ -93,19 +150,112 @@ def check_resumable(out: Path, meta: dict, sweep: Sweep, chunk: int | None) -> i
     return size
 
 
-def done_chunks(out: Path, n_chunks: int) -> set[int]:
-    return {i for i in range(n_chunks) if chunk_path(out, i).exists()}
+def chunk_provenance(sweep: Sweep, i: int, size: int, run_id: str) -> dict:
+    """What a chunk file says about where it came from."""
+    return dict(
+        format=CHUNK_FORMAT,
+        sweep_hash=sweep.digest,
+        code_hash=code_hash(),
+        chunk=i,
+        chunk_size=size,
+        n_members=sweep.n_members,
+        run=run_id,
+    )
 
 
-def check_chunk(out: Path, i: int, chunk: int, n_members: int) -> None:
-    """ValueError if chunk file i does not hold exactly its members."""
-    with np.load(chunk_path(out, i)) as z:
-        want = np.arange(i * chunk, min(n_members, (i + 1) * chunk))
-        if not np.array_equal(z["index"], want):
-            raise ValueError(
-                f"{out / 'chunks'}/chunk_{i:05d}.npz holds members {z['index'].tolist()}, "
-                f"expected {want.tolist()}; the store is inconsistent, remove it"
+def save_chunk(path: Path, arrays: dict, prov: dict) -> None:
+    """A chunk file: the arrays, `__provenance__` (JSON) and `__checksum__` (sha256 of both)."""
+    save_checked_npz(path, arrays, prov, PROVENANCE_KEY)
+
+
+def read_chunk(path: Path) -> tuple[dict, dict]:
+    """(arrays, provenance) of a chunk file whose checksum holds; DamagedChunkError saying why
+    not (unreadable or truncated, no provenance, numbers changed)."""
+    return load_checked_npz(path, PROVENANCE_KEY)
+
+
+def chunk_files(out: Path) -> dict[int, Path]:
+    """{chunk number: path} of the chunk files in `out`/chunks."""
+    found = {}
+    for p in sorted((Path(out) / "chunks").glob("chunk_*.npz")):
+        stem = p.stem[len("chunk_") :]
+        if stem.isdigit():
+            found[int(stem)] = p
+    return found
+
+
+def scan_chunks(out: Path, sweep: Sweep, size: int | None, log=print) -> tuple[int | None, dict]:
+    """(chunk size, {chunk number: run id}) of the trusted chunks of the store `out`.
+
+    A chunk is trusted on its own provenance alone: its checksum holds, and it names this sweep
+    file's hash, this code's hash, its own position and the chunk size (`size`, or, when no
+    meta.json says it, the size the chunks agree on). A damaged or misplaced chunk is set aside
+    (`rcm_jax.apps.files.set_aside`) to be recomputed; a sound chunk of another sweep file or
+    other code refuses the whole store (ForeignStoreError)."""
+    this_code = code_hash()
+    sound: dict[int, dict] = {}
+    for i, path in chunk_files(out).items():
+        try:
+            arrays, prov = read_chunk(path)
+        except DamagedChunkError as err:
+            set_aside(path, str(err), log=log)
+            continue
+        if prov.get("sweep_hash") != sweep.digest or prov.get("code_hash") != this_code:
+            which = (
+                f"sweep file hash {prov.get('sweep_hash')}, this file {sweep.digest}"
+                if prov.get("sweep_hash") != sweep.digest
+                else f"code hash {prov.get('code_hash')}, this code {this_code}"
             )
+            raise ForeignStoreError(
+                f"{path}: holds results of another sweep file or other rcm_jax code ({which}); "
+                "use another --out or remove the directory"
+            )
+        sound[i] = dict(prov, _arrays=arrays, _path=path)
+    if size is None and sound:
+        sizes = sorted({p.get("chunk_size") for p in sound.values()}, key=str)
+        size = sizes[0] if len(sizes) == 1 and isinstance(sizes[0], int) else None
+        if size is None:
+            raise ForeignStoreError(
+                f"{out}: its chunks disagree on the chunk size ({sizes}) and meta.json is gone; "
+                "use another --out or remove the directory"
+            )
+    trusted = {}
+    for i, prov in sound.items():
+        want = np.arange(i * size, min(sweep.n_members, (i + 1) * size))
+        index = prov["_arrays"].get("index")
+        if (
+            prov.get("chunk") != i
+            or prov.get("chunk_size") != size
+            or prov.get("n_members") != sweep.n_members
+            or index is None
+            or not np.array_equal(index, want)
+        ):
+            reason = (
+                f"misplaced (it holds chunk {prov.get('chunk')} of size {prov.get('chunk_size')}, "
+                f"expected chunk {i} of size {size})"
+            )
+            set_aside(prov["_path"], reason, log=log)
+            continue
+        trusted[i] = prov.get("run")
+    return size, trusted
+
+
+def rebuilt_meta(meta: dict | None, sweep: Sweep, size: int, n_chunks: int, trusted: dict) -> dict:
+    """meta.json rebuilt from the chunks: progress (`done_chunks`, `complete`, each run's
+    `chunks_done`) recounted from the trusted chunks' provenance; the record of earlier runs
+    kept from `meta` where it was readable."""
+    out = new_meta(sweep, size, n_chunks) if meta is None else dict(meta)
+    if meta is None:
+        out["rebuilt"] = now()
+    out["done_chunks"] = sorted(trusted)
+    out["complete"] = len(trusted) == n_chunks
+    counts: dict = {}
+    for run_id in trusted.values():
+        counts[run_id] = counts.get(run_id, 0) + 1
+    for run in out.get("runs", []):
+        if "id" in run:
+            run["chunks_done"] = counts.get(run["id"], 0)
+    return out
 
 
 def chunk_arrays(index, seeds, metrics, traces: dict, trace_t) -> dict:
@@ -121,14 +271,32 @@ def chunk_arrays(index, seeds, metrics, traces: dict, trace_t) -> dict:
     return arrays
 
 
-def load_chunks(out: Path, n_chunks: int) -> list[dict]:
-    chunks = []
-    for i in range(n_chunks):
-        p = chunk_path(out, i)
-        if p.exists():
-            with np.load(p) as z:
-                chunks.append({k: z[k] for k in z.files})
-    return chunks
+def load_chunks(out: Path, chunks) -> list[dict]:
+    """The arrays of the chunk files `chunks` (numbers) of `out`, each checked again."""
+    loaded = []
+    for i in sorted(chunks):
+        path = chunk_path(out, i)
+        try:
+            arrays, _ = read_chunk(path)
+        except DamagedChunkError as err:
+            raise ValueError(f"{path}: {err}; run the sweep again to recompute it") from None
+        loaded.append(arrays)
+    return loaded
+
+
+def summary_note(out: Path, chunks) -> str:
+    """What a reader of members.csv must know about the members of `chunks` (numbers): how many
+    diverged, and which metrics have no data (NaN: an empty window) in how many others; "" if
+    nothing."""
+    loaded = load_chunks(out, chunks)
+    diverged = np.concatenate([c["metric_diverged"] for c in loaded]).astype(bool)
+    parts = [f"{int(diverged.sum())} of {diverged.size} members diverged"] if diverged.any() else []
+    for name in ("rcm_error_rms", "estimation_rms"):
+        values = np.concatenate([c[f"metric_{name}"] for c in loaded])
+        empty = int(np.sum(np.isnan(values) & ~diverged))
+        if empty:
+            parts.append(f"{name} has no data (NaN, an empty window) in {empty} members")
+    return "; ".join(parts)
 
 
 def format_value(v) -> str:
@@ -140,9 +308,9 @@ def format_value(v) -> str:
     return str(v)
 
 
-def write_table(sweep: Sweep, out: Path, n_chunks: int):
-    """members.csv from the completed chunks: one row per member, sorted by index."""
-    chunks = load_chunks(out, n_chunks)
+def write_table(sweep: Sweep, out: Path, chunks):
+    """members.csv from the completed chunks (numbers): one row per member, sorted by index."""
+    chunks = load_chunks(out, chunks)
     pts = points(sweep)
     fields = [a.field for a in sweep.axes]
     header = ["index", *fields, "seed", *metric_columns()]
@@ -169,9 +337,9 @@ def write_table(sweep: Sweep, out: Path, n_chunks: int):
     atomic_write(out / "members.csv", buf.getvalue().encode())
 
 
-def write_arrays(out: Path, n_chunks: int):
-    """arrays.npz: the traces of every member, in index order."""
-    chunks = load_chunks(out, n_chunks)
+def write_arrays(out: Path, chunks):
+    """arrays.npz: the traces of every member of the chunks (numbers), in index order."""
+    chunks = load_chunks(out, chunks)
     keys = [k for k in chunks[0] if k.startswith("trace_") and k != "trace_t"]
     order = np.argsort(np.concatenate([c["index"] for c in chunks]))
     arrays = {
@@ -185,17 +353,31 @@ def write_arrays(out: Path, n_chunks: int):
 
 def read_table(path: str | Path) -> tuple[list[str], list[list[str]]]:
     """(header, rows) of a members.csv, every cell a string."""
-    with open(path, newline="") as fh:
-        r = list(csv.reader(fh))
-    return r[0], r[1:]
+    return read_table_text(read_text(path))
+
+
+def read_table_text(text: str) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) of the text of a members.csv (([], []) when empty)."""
+    r = list(csv.reader(io.StringIO(text, newline="")))
+    return (r[0], r[1:]) if r else ([], [])
 
 
 def store_sweep(out: str | Path) -> Sweep:
-    """The sweep a result directory was made from (its saved sweep.toml)."""
+    """The sweep a result directory was made from (its saved sweep.toml); errors name the
+    file."""
     out = Path(out)
+    if not out.is_dir():
+        raise InputError(f"{out}: not a folder; expected a sweep's result directory")
     if not (out / "sweep.toml").exists() or not (out / "meta.json").exists():
         raise FileNotFoundError(f"{out}: not a sweep result directory (no sweep.toml/meta.json)")
-    meta = json.loads((out / "meta.json").read_text())
+    try:
+        meta = json.loads(read_text(out / "meta.json"))
+        if not isinstance(meta, dict) or not isinstance(meta.get("sweep"), str):
+            raise ValueError("no sweep name")
+    except ValueError as err:
+        raise InputError(
+            f"{out / 'meta.json'}: damaged ({err}); run the sweep again to rebuild it"
+        ) from None
     gains = out / "gains.toml"
     return load_sweep(
         out / "sweep.toml", name=meta["sweep"], gains=gains if gains.exists() else None

@@ -21,6 +21,8 @@ from rcm_jax.apps.tuning.loss import (
 from rcm_jax.apps.tuning.report import gains_fragment, write_report
 from rcm_jax.apps.tuning.run import (
     compiled_loss,
+    initial_state,
+    load_checkpoint,
     nan_if_norm_overflows,
     optimizer,
     run_tuning,
@@ -40,6 +42,8 @@ __all__ = [
     "gains_fragment",
     "gains_of",
     "init",
+    "initial_state",
+    "load_checkpoint",
     "load_tune_config",
     "logit",
     "loss_terms",

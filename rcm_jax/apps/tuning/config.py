@@ -10,37 +10,40 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
 from rcm_jax.apps.tuning.loss import TUNABLE, LossWeights
-from rcm_jax.loop import sim
+from rcm_jax.loop import budget, sim
+from rcm_jax.loop.budget import DEFAULT_LIMITS, Limits
+from rcm_jax.loop.inputs import InputError, read_toml, shown
 from rcm_jax.loop.scenario import check_value, make_scenario, validate
 
+# key: (kind, shape, default, check, high)
 _TUNE_SCHEMA = {
-    "params": ("str_list", None, ["K_rcm", "K_t", "K_0"], None),
-    "steps": ("int", (), 30, "pos"),
-    "learning_rate": ("float", (), 0.1, "pos"),
-    "schedule": ("str", (), "cosine", ("cosine", "constant")),
-    "clip_norm": ("float", (), 1.0, "pos"),
-    "eval_every": ("int", (), 5, "pos"),
-    "patience": ("int", (), 4, "pos"),
-    "horizon": ("float", (), 2.0, "pos"),
-    "seed": ("int", (), 0, "nonneg"),
+    "params": ("str_list", None, ["K_rcm", "K_t", "K_0"], None, None),
+    "steps": ("int", (), 30, "pos", 100_000),
+    "learning_rate": ("float", (), 0.1, "pos", None),
+    "schedule": ("str", (), "cosine", ("cosine", "constant"), None),
+    "clip_norm": ("float", (), 1.0, "pos", None),
+    "eval_every": ("int", (), 5, "pos", 100_000),
+    "patience": ("int", (), 4, "pos", 100_000),
+    "horizon": ("float", (), 2.0, "pos", None),
+    "seed": ("int", (), 0, "nonneg", 2**31 - 1),
 }
 _SET_SCHEMA = {
-    "n_train": ("int", (), 8, "pos"),
-    "n_val": ("int", (), 8, "pos"),
-    "kinds": ("str_list", None, ["sine", "breathing_heartbeat", "constant"], None),
-    "frequency_hz": ("float", (2,), [0.2, 1.5], "pos"),
-    "amplitude_N": ("float", (2,), [0.5, 3.0], "pos"),
-    "noise_std": ("float", (), 2e-5, "nonneg"),
-    "mass_error": ("float", (), 0.05, "nonneg"),
-    "coulomb_max_Nm": ("float", (), 0.2, "nonneg"),
-    "incision_motion_m": ("float", (2,), [0.0, 0.005], "nonneg"),
+    "n_train": ("int", (), 8, "pos", None),
+    "n_val": ("int", (), 8, "pos", None),
+    "kinds": ("str_list", None, ["sine", "breathing_heartbeat", "constant"], None, None),
+    "frequency_hz": ("float", (2,), [0.2, 1.5], "pos", None),
+    "amplitude_N": ("float", (2,), [0.5, 3.0], "pos", None),
+    "noise_std": ("float", (), 2e-5, "nonneg", 1.0),
+    "mass_error": ("float", (), 0.05, "nonneg", 0.99),
+    "coulomb_max_Nm": ("float", (), 0.2, "nonneg", None),
+    "incision_motion_m": ("float", (2,), [0.0, 0.005], "nonneg", None),
 }
+_RANGES = ("frequency_hz", "amplitude_N", "incision_motion_m")  # [low, high] of a uniform draw
 _KINDS = ("constant", "square", "sine", "heartbeat", "breathing_heartbeat")
 
 
@@ -68,75 +71,98 @@ def _section(doc, name, schema, source):
     """The keys of section `name` of `doc`, checked against `schema`, defaults filled in."""
     given = doc.get(name, {})
     if not isinstance(given, dict):
-        raise ValueError(f"{source}: [{name}] must be a table")
+        raise InputError(f"{source}: [{name}] must be a table, got {shown(given)}")
     for key in given:
         if key not in schema:
-            raise ValueError(
+            raise InputError(
                 f"{source}: unknown key {name}.{key}; expected one of {sorted(schema)}"
             )
     out = {}
-    for key, (kind, shape, default, check) in schema.items():
+    for key, (kind, shape, default, check, high) in schema.items():
         value = given.get(key, default)
         where = f"{source}: {name}.{key}"
         if kind == "str_list":
-            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-                raise ValueError(f"{where}: expected a list of strings, got {value!r}")
+            if (
+                not isinstance(value, list)
+                or not value
+                or not all(isinstance(v, str) for v in value)
+            ):
+                raise InputError(
+                    f"{where}: expected a non-empty list of strings, got {shown(value)}"
+                )
         else:
-            check_value(where, value, kind, shape, check)
+            check_value(where, value, kind, shape, check, high)
+        if key in _RANGES and value[0] > value[1]:
+            raise InputError(f"{where}: expected [low, high] with low <= high, got {shown(value)}")
         out[key] = value
     return out
 
 
-def load_tune_config(doc: dict | str | Path, source: str | None = None) -> TuneConfig:
-    """Validate a tuning file (path or parsed dict); errors name the key."""
+def load_tune_config(
+    doc: dict | str | Path, source: str | None = None, limits: Limits = DEFAULT_LIMITS
+) -> TuneConfig:
+    """Validate a tuning file (path or parsed dict); errors (`InputError`) name the file and
+    the key. The run's size (members x steps of every loss evaluation, gradients counted
+    twice) is checked against `limits` before anything is built."""
     if not isinstance(doc, dict):
         path = Path(doc)
         source = source or str(path)
-        text = path.read_text()
-        try:
-            doc = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as err:
-            raise ValueError(f"{path}: not valid TOML: {err}") from err
+        doc, _ = read_toml(path, source)
     source = source or "tune"
     for name in doc:
         if name not in ("scenario", "tune", "loss", "set"):
-            raise ValueError(
+            raise InputError(
                 f"{source}: unknown section [{name}]; expected scenario, tune, loss, set"
             )
     tune = _section(doc, "tune", _TUNE_SCHEMA, source)
     sset = _section(doc, "set", _SET_SCHEMA, source)
     loss_doc = doc.get("loss", {})
+    if not isinstance(loss_doc, dict):
+        raise InputError(f"{source}: [loss] must be a table, got {shown(loss_doc)}")
     names = {f.name for f in dataclasses.fields(LossWeights)}
     for key in loss_doc:
         if key not in names:
-            raise ValueError(f"{source}: unknown key loss.{key}; expected one of {sorted(names)}")
+            raise InputError(f"{source}: unknown key loss.{key}; expected one of {sorted(names)}")
     try:
         weights = LossWeights(**loss_doc)
     except ValueError as err:
-        raise ValueError(f"{source}: {err}") from err
+        raise InputError(f"{source}: {err}") from None
     for k in sset["kinds"]:
         if k not in _KINDS:
-            raise ValueError(f"{source}: set.kinds: unknown {k!r}; expected from {list(_KINDS)}")
+            raise InputError(f"{source}: set.kinds: unknown {k!r}; expected from {list(_KINDS)}")
     for p in tune["params"]:
         if p not in TUNABLE:
-            raise ValueError(f"{source}: tune.params: unknown {p!r}; expected from {list(TUNABLE)}")
-    if not tune["params"]:
-        raise ValueError(f"{source}: tune.params: expected at least one gain to tune")
+            raise InputError(f"{source}: tune.params: unknown {p!r}; expected from {list(TUNABLE)}")
     if len(set(tune["params"])) != len(tune["params"]):
-        raise ValueError(f"{source}: tune.params: duplicate names in {tune['params']}")
-    scen = validate(doc.get("scenario", {}), f"{source} [scenario]")
+        raise InputError(f"{source}: tune.params: duplicate names in {tune['params']}")
+    scen = validate(doc.get("scenario", {}), f"{source} [scenario]", limits)
     dt, every = scen["timing"]["dt"], scen["timing"]["log_every"]
     n_steps = tune["horizon"] / dt
     if abs(n_steps - round(n_steps)) > 1e-6 * max(1.0, n_steps) or round(n_steps) % every:
-        raise ValueError(
+        raise InputError(
             f"{source}: tune.horizon ({tune['horizon']} s) must be a multiple of "
             f"scenario.timing.dt * log_every ({dt} s * {every})"
         )
     if tune["horizon"] > scen["timing"]["duration"] + 1e-9:
-        raise ValueError(
+        raise InputError(
             f"{source}: tune.horizon ({tune['horizon']} s) is longer than the scenario "
             f"(scenario.timing.duration = {scen['timing']['duration']} s)"
         )
+    if scen["timing"]["settle_time"] >= tune["horizon"]:
+        raise InputError(
+            f"{source}: scenario.timing.settle_time ({scen['timing']['settle_time']} s) must "
+            f"lie before tune.horizon ({tune['horizon']} s): the loss's window would be empty"
+        )
+    members = sset["n_train"] + sset["n_val"]
+    horizon = dict(scen, timing=dict(scen["timing"], duration=tune["horizon"]))
+    size = budget.scenario_size(horizon, members)
+    evaluations = 3 * tune["steps"] + 2  # a gradient costs about two rollouts, +1 evaluation
+    budget.RunSize(
+        members=members,
+        steps=size.steps,
+        physics_steps=size.physics_steps * evaluations,
+        bytes=size.bytes,
+    ).check(limits, source, "the tuning run")
     digest = hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
     return TuneConfig(
         params=tuple(tune["params"]),

@@ -48,7 +48,9 @@ class LossWeights:
     def __post_init__(self):
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            if isinstance(v, bool) or not (
+                isinstance(v, int | float) and math.isfinite(v) and v >= 0
+            ):
                 raise ValueError(f"loss.{f.name}: expected a finite number >= 0, got {v!r}")
 
 

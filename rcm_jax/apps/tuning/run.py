@@ -8,7 +8,6 @@ The numbers of a tuning checkpoint depend on this module, so it is one of
 
 from __future__ import annotations
 
-import pickle
 import time
 from pathlib import Path
 
@@ -18,7 +17,8 @@ import numpy as np
 import optax
 
 from rcm_jax.apps import provenance
-from rcm_jax.apps.files import atomic_write
+from rcm_jax.apps.files import DamagedFileError, load_checked_npz, save_checked_npz, set_aside
+from rcm_jax.apps.runtime import RunInterruptedError
 from rcm_jax.apps.tuning.config import TuneConfig, scenario_set
 from rcm_jax.apps.tuning.loss import init, make_loss
 from rcm_jax.core.params import lwr4plus
@@ -52,9 +52,69 @@ def skipped_updates(opt_state) -> int:
     return int(optax.tree.get(opt_state, "total_notfinite"))
 
 
+CHECKPOINT_FORMAT = 2  # an NPZ of arrays and a JSON state with a checksum (no pickle)
+_JSON_KEYS = ("step", "history", "best_val", "bad_evals", "wall_s", "hash", "code_hash", "val0")
+
+
+DamagedCheckpointError = DamagedFileError  # a checkpoint that cannot be trusted
+STATE_KEY = "__state__"
+
+
 def save_checkpoint(path: Path, state: dict) -> None:
-    """The loop's state (JAX arrays as NumPy) pickled to `path`, atomically."""
-    atomic_write(path, pickle.dumps(jax.tree_util.tree_map(np.asarray, state)))
+    """The loop's state to `path`, atomically, as an NPZ that loads without pickle: arrays
+    `theta.<name>`, `best_theta.<name>`, `opt.<i>` (the optimizer state's leaves in tree
+    order), `__state__` (JSON: step, history, best and patience counters, the tuning file's and
+    the code's hashes) and `__checksum__` (sha256 of all of them)."""
+    arrays = {f"theta.{k}": np.asarray(v) for k, v in state["theta"].items()}
+    arrays.update({f"best_theta.{k}": np.asarray(v) for k, v in state["best_theta"].items()})
+    for i, leaf in enumerate(jax.tree_util.tree_leaves(state["opt"])):
+        arrays[f"opt.{i}"] = np.asarray(leaf)
+    doc = {k: state[k] for k in _JSON_KEYS if k in state}
+    doc["format"] = CHECKPOINT_FORMAT
+    save_checked_npz(path, arrays, doc, STATE_KEY)
+
+
+def load_checkpoint(path: Path, template: dict) -> dict:
+    """The state saved by `save_checkpoint`, its arrays laid out as `template`'s (the fresh
+    state of the same tuning file, `initial_state`); DamagedCheckpointError saying why it
+    cannot be trusted."""
+    arrays, doc = load_checked_npz(path, STATE_KEY)
+    state = dict(doc)
+    leaves, treedef = jax.tree_util.tree_flatten(template["opt"])
+    for key in ("theta", "best_theta"):
+        names = sorted(template[key])
+        if sorted(k.partition(".")[2] for k in arrays if k.startswith(key + ".")) != names:
+            raise DamagedCheckpointError(f"its {key} holds other gains than {names}")
+        state[key] = {n: jnp.asarray(arrays[f"{key}.{n}"]) for n in template[key]}
+    opt = []
+    for i, leaf in enumerate(leaves):
+        a = arrays.get(f"opt.{i}")
+        if a is None or a.shape != np.shape(leaf) or a.dtype != np.asarray(leaf).dtype:
+            raise DamagedCheckpointError("its optimizer state does not fit this tuning file")
+        opt.append(jnp.asarray(a))
+    state["opt"] = jax.tree_util.tree_unflatten(treedef, opt)
+    return state
+
+
+def initial_state(cfg: TuneConfig, train=None) -> dict:
+    """The loop's state before its first step: the gains of the training set's first member
+    (`train`, default: the tuning file's training set), a fresh optimizer state, no history;
+    also the layout that `load_checkpoint` reads a checkpoint into."""
+    if train is None:
+        train = scenario_set(cfg, cfg.set["n_train"], cfg.seed * 2)
+    theta0 = init(jax.tree_util.tree_map(lambda x: x[0], train), cfg.params)
+    return dict(
+        theta=theta0,
+        opt=optimizer(cfg).init(theta0),
+        step=0,
+        history=[],
+        best_theta=theta0,
+        best_val=float("inf"),
+        bad_evals=0,
+        wall_s=0.0,
+        hash=cfg.source_hash,
+        code_hash=provenance.code_digest(*provenance.TUNING_CODE),
+    )
 
 
 _COMPILED: dict = {}
@@ -75,6 +135,9 @@ def run_tuning(
     """Optimise; checkpoint every step to `checkpoint` (resumes from it when present).
 
     `max_steps` stops early after that many steps of this call (used to test interruption).
+    A damaged checkpoint is set aside (`rcm_jax.apps.files.set_aside`) and the run starts
+    again; one of another tuning file or other code is refused (ValueError). Ctrl-C raises
+    `rcm_jax.apps.runtime.RunInterruptedError` naming the step kept.
     Returns dict(theta, best_theta, history, skipped, steps_done, finished, wall_s, and the
     train and val batches with their `loss`).
     """
@@ -82,24 +145,16 @@ def run_tuning(
     val = scenario_set(cfg, cfg.set["n_val"], cfg.seed * 2 + 1)
     value_and_grad, evaluate, loss = compiled_loss(cfg, train)
     opt = optimizer(cfg)
-    theta0 = init(jax.tree_util.tree_map(lambda x: x[0], train), cfg.params)
-    state = dict(
-        theta=theta0,
-        opt=opt.init(theta0),
-        step=0,
-        history=[],
-        best_theta=theta0,
-        best_val=float("inf"),
-        bad_evals=0,
-        wall_s=0.0,
-        hash=cfg.source_hash,
-        code_hash=provenance.code_digest(*provenance.TUNING_CODE),
-    )
+    state = initial_state(cfg, train)
     ckpt = Path(checkpoint) if checkpoint else None
+    saved = None
     if ckpt and ckpt.exists():
-        with open(ckpt, "rb") as fh:
-            saved = pickle.load(fh)
-        if saved["hash"] != cfg.source_hash:
+        try:
+            saved = load_checkpoint(ckpt, state)
+        except DamagedCheckpointError as err:
+            set_aside(ckpt, str(err), then="tuning starts again from step 0", log=log)
+    if saved is not None:
+        if saved.get("hash") != cfg.source_hash:
             raise ValueError(f"{ckpt}: checkpoint belongs to another tuning file; remove it")
         if saved.get("code_hash") != (this_code := provenance.code_digest(*provenance.TUNING_CODE)):
             raise ValueError(
@@ -107,12 +162,6 @@ def run_tuning(
                 f"{saved.get('code_hash')}, this code {this_code}); resuming "
                 "would mix two versions of the loss: remove it to start again"
             )
-        treedef = jax.tree_util.tree_structure(state["opt"])
-        saved["opt"] = jax.tree_util.tree_unflatten(
-            treedef, [jnp.asarray(x) for x in jax.tree_util.tree_leaves(saved["opt"])]
-        )
-        saved["theta"] = {k: jnp.asarray(v) for k, v in saved["theta"].items()}
-        saved["best_theta"] = {k: jnp.asarray(v) for k, v in saved["best_theta"].items()}
         state = saved
         log(f"resuming from {ckpt} at step {state['step']}")
     t_start = time.perf_counter() - state["wall_s"]
@@ -124,42 +173,52 @@ def run_tuning(
         val0, _ = evaluate(state["theta"], val)
         state["best_val"] = state["val0"] = float(val0)
     done_here = 0
-    while state["step"] < cfg.steps and state["bad_evals"] < cfg.patience:
-        if max_steps is not None and done_here >= max_steps:
-            break
-        (value, terms), grad = value_and_grad(state["theta"], train)
-        updates, state["opt"] = opt.update(grad, state["opt"], state["theta"])
-        state["theta"] = optax.apply_updates(state["theta"], updates)
-        step = state["step"] = state["step"] + 1
-        row = dict(
-            step=step,
-            train=float(value),
-            **{f"train_{k}": float(v) for k, v in terms._asdict().items()},
+    kept = state["step"] if saved is not None else None
+    try:
+        while state["step"] < cfg.steps and state["bad_evals"] < cfg.patience:
+            if max_steps is not None and done_here >= max_steps:
+                break
+            (value, terms), grad = value_and_grad(state["theta"], train)
+            updates, state["opt"] = opt.update(grad, state["opt"], state["theta"])
+            state["theta"] = optax.apply_updates(state["theta"], updates)
+            step = state["step"] = state["step"] + 1
+            row = dict(
+                step=step,
+                train=float(value),
+                **{f"train_{k}": float(v) for k, v in terms._asdict().items()},
+            )
+            row["skipped_total"] = skipped_updates(state["opt"])
+            if step % cfg.eval_every == 0 or step == cfg.steps:
+                val_value, _ = evaluate(state["theta"], val)
+                row["val"] = float(val_value)
+                if row["val"] < state["best_val"]:
+                    state["best_val"], state["best_theta"], state["bad_evals"] = (
+                        row["val"],
+                        state["theta"],
+                        0,
+                    )
+                else:
+                    state["bad_evals"] += 1
+            state["history"].append(row)
+            state["wall_s"] = time.perf_counter() - t_start
+            if ckpt:
+                save_checkpoint(ckpt, state)
+                kept = step
+            done_here += 1
+            bar = "#" * int(30 * step / cfg.steps)
+            log(
+                f"step {step:3d}/{cfg.steps} [{bar:30s}] train {row['train']:.4f} "
+                f"(est {row['train_estimation']:.3f} rcm {row['train_rcm']:.3f} "
+                f"contact {row['train_contact']:.3f})"
+                + (f" val {row['val']:.4f}" if "val" in row else "")
+            )
+    except KeyboardInterrupt:
+        where = (
+            f"the checkpoint {ckpt} keeps step {kept}; run the same command again to resume"
+            if ckpt and kept is not None
+            else "no step was kept"
         )
-        row["skipped_total"] = skipped_updates(state["opt"])
-        if step % cfg.eval_every == 0 or step == cfg.steps:
-            val_value, _ = evaluate(state["theta"], val)
-            row["val"] = float(val_value)
-            if row["val"] < state["best_val"]:
-                state["best_val"], state["best_theta"], state["bad_evals"] = (
-                    row["val"],
-                    state["theta"],
-                    0,
-                )
-            else:
-                state["bad_evals"] += 1
-        state["history"].append(row)
-        state["wall_s"] = time.perf_counter() - t_start
-        if ckpt:
-            save_checkpoint(ckpt, state)
-        done_here += 1
-        bar = "#" * int(30 * step / cfg.steps)
-        log(
-            f"step {step:3d}/{cfg.steps} [{bar:30s}] train {row['train']:.4f} "
-            f"(est {row['train_estimation']:.3f} rcm {row['train_rcm']:.3f} "
-            f"contact {row['train_contact']:.3f})"
-            + (f" val {row['val']:.4f}" if "val" in row else "")
-        )
+        raise RunInterruptedError(f"tune: interrupted; {where}") from None
     finished = state["step"] >= cfg.steps or state["bad_evals"] >= cfg.patience
     return dict(
         theta=state["theta"],
