@@ -249,6 +249,8 @@ def corruptions(f: schema.Field) -> list[tuple[str, object]]:
     if f.kind == "bool":
         return [("a number", 1), ("a string", "true"), ("a list", [f.default]), ("a table", table)]
     one = [("a bool", True), ("nan", math.nan), ("inf", math.inf), ("-inf", -math.inf)]
+    huge = 10 * schema.MAX_MAGNITUDE  # float32 holds it as inf or overflows soon after
+    one += [("huge", int(huge) if f.kind == "int" else huge), ("-huge", -huge)]
     if f.kind == "int":
         one.append(("a float", 1.5))
     one += _out_of_range(f)

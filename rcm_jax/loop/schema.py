@@ -278,6 +278,7 @@ def label(name: str) -> str:
 
 
 MAX_LIST = 1000  # entries of a list of free length (a lambda_d schedule)
+MAX_MAGNITUDE = 1e15  # any number: float32 (3.4e38) would overflow in products of such values
 
 
 def check_value(where: str, value: Any, kind: str, shape, check, high=None, low=None) -> Any:
@@ -316,13 +317,18 @@ def check_value(where: str, value: Any, kind: str, shape, check, high=None, low=
         raise InputError(f"{where}: values must be finite, got {shown(value)}") from None
     if not np.all(np.isfinite(arr)):
         raise InputError(f"{where}: values must be finite, got {shown(value)}")
+    if np.any(np.abs(arr) > MAX_MAGNITUDE):
+        raise InputError(
+            f"{where}: expected magnitudes <= {MAX_MAGNITUDE:g} (float32 overflows soon after), "
+            f"got {shown(value)}"
+        )
     if check == "nonneg" and np.any(arr < 0):
         raise InputError(f"{where}: expected values >= 0, got {shown(value)}")
     if check == "pos" and np.any(arr <= 0):
         raise InputError(f"{where}: expected values > 0, got {shown(value)}")
     if check == "unit" and np.any((arr < 0) | (arr > 1)):
         raise InputError(f"{where}: lambda must lie in [0, 1], got {shown(value)}")
-    if check == "unitvec" and not np.isclose(np.linalg.norm(arr), 1.0, atol=1e-6):
+    if check == "unitvec" and not np.isclose(np.sqrt(np.sum(arr**2)), 1.0, atol=1e-6):
         raise InputError(f"{where}: expected a unit vector, got {shown(value)}")
     if high is not None and np.any(arr > high):
         raise InputError(f"{where}: expected values <= {_bound(high)}, got {shown(value)}")

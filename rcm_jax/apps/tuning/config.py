@@ -24,12 +24,12 @@ from rcm_jax.loop.scenario import check_value, make_scenario, validate
 _TUNE_SCHEMA = {
     "params": ("str_list", None, ["K_rcm", "K_t", "K_0"], None, None),
     "steps": ("int", (), 30, "pos", 100_000),
-    "learning_rate": ("float", (), 0.1, "pos", None),
+    "learning_rate": ("float", (), 0.1, "pos", 100.0),  # steps of log-gains
     "schedule": ("str", (), "cosine", ("cosine", "constant"), None),
     "clip_norm": ("float", (), 1.0, "pos", None),
     "eval_every": ("int", (), 5, "pos", 100_000),
     "patience": ("int", (), 4, "pos", 100_000),
-    "horizon": ("float", (), 2.0, "pos", None),
+    "horizon": ("float", (), 2.0, "pos", 1e6),  # s, as timing.duration
     "seed": ("int", (), 0, "nonneg", 2**31 - 1),
 }
 _SET_SCHEMA = {

@@ -48,10 +48,9 @@ class LossWeights:
     def __post_init__(self):
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if isinstance(v, bool) or not (
-                isinstance(v, int | float) and math.isfinite(v) and v >= 0
-            ):
-                raise ValueError(f"loss.{f.name}: expected a finite number >= 0, got {v!r}")
+            number = isinstance(v, int | float) and not isinstance(v, bool)
+            if not (number and math.isfinite(v) and 0 <= v <= 1e15):
+                raise ValueError(f"loss.{f.name}: expected a finite number in [0, 1e15], got {v!r}")
 
 
 class LossTerms(NamedTuple):
