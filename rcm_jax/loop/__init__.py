@@ -4,8 +4,10 @@
 fields and labels derive from it), `scenario` (the Scenario pytree; reads scenario TOML), `step`
 (loop state and one control step), `physics` (the `model` and `mjx` backends), `sim` (rollouts:
 one `lax.scan`, jit-compiled and batched), `kinematic_sim` (the kinematic RCM loop of thesis
-section 5.2), `metrics`, `mjcf` (the MJCF text and its loader) and `progress` (the pluggable
-sink that rollouts report to; the application layer brings the sink).
+section 5.2), `metrics`, `mjcf` (the MJCF text and its loader), `progress` (the pluggable
+sink that rollouts report to; the application layer brings the sink), `inputs` (reading a
+user's file: one clear error for every way it can be wrong) and `budget` (a run's size from its
+scenario, checked against limits before anything is allocated).
 
 May import: the standard library, NumPy, JAX, MuJoCo/MJX, `rcm_jax.core` and the loop's own
 modules; never `rcm_jax.apps` or `rcm_jax` itself (tests/test_layers.py checks it). It reads
