@@ -186,7 +186,11 @@ def sweep_doc() -> dict:
 def tune_doc() -> dict:
     """A valid tuning file: one gradient step over two tiny members."""
     return {
-        "scenario": {"task": {"q0": Q_CONV}, "timing": dict(TINY_TIMING)},
+        "scenario": {
+            "task": {"q0": Q_CONV},
+            "timing": dict(TINY_TIMING),
+            "force": {"t_on": 0.0},
+        },
         "tune": {"steps": 1, "horizon": 0.1, "eval_every": 1},
         "set": {"n_train": 1, "n_val": 1},
     }
@@ -550,7 +554,12 @@ SCENARIO_ISSUE_CASES = {
     ),
     "seed 2**32": ({"sensing": {"seed": 4294967296}}, "sensing.seed"),
     "duration 1e9": ({"timing": {"duration": 1e9}}, "timing.duration"),
-    "dt 1e-9 for 1 s": ({"timing": {"dt": 1e-9, "duration": 1.0}}, LIMIT_OPTIONS),
+    "dt 1e-9 for 1 s": ({"timing": {"dt": 1e-9, "duration": 1.0}}, "timing.dt"),
+    "dt 5e-324": ({"timing": {"dt": 5e-324, "duration": 1.0}}, "timing.dt"),
+    "1e9 steps logged rarely": (
+        {"timing": {"dt": 1e-6, "duration": 1000.0, "log_every": 1_000_000}},
+        LIMIT_OPTIONS,
+    ),
     "substeps 1e7": ({"timing": {"substeps": 10_000_000}}, "timing.substeps"),
     "settle after the end": ({"timing": {"settle_time": 20.0}}, "timing.settle_time"),
     "settle at the end": (
@@ -593,6 +602,14 @@ SWEEP_ISSUE_CASES = {
     "memory_mb inf": (lambda d: d["sweep"].update(memory_mb=math.inf), "sweep.memory_mb"),
     "memory_mb nan": (lambda d: d["sweep"].update(memory_mb=math.nan), "sweep.memory_mb"),
     "memory_mb 0": (lambda d: d["sweep"].update(memory_mb=0), "sweep.memory_mb"),
+    "memory_mb 1e305": (lambda d: d["sweep"].update(memory_mb=1e305), "sweep.memory_mb"),
+    "plot of a string field": (
+        lambda d: (
+            d["vary"].update({"force.kind": {"values": ["sine", "square"]}}),
+            d["plot"][0].update(x="force.kind"),
+        ),
+        "plot[0].x",
+    ),
     "name absolute": (
         lambda d: d["sweep"].update(name="/tmp/outside"),
         "sweep.name",
@@ -640,6 +657,13 @@ TUNE_ISSUE_CASES = {
     "reversed frequency_hz": (
         lambda d: d["set"].update(frequency_hz=[1.5, 0.2]),
         "set.frequency_hz",
+    ),
+    "horizon 1e308": (lambda d: d["tune"].update(horizon=1e308), "tune.horizon"),
+    "learning_rate 1e9": (lambda d: d["tune"].update(learning_rate=1e9), "tune.learning_rate"),
+    "loss.rcm 1e308": (lambda d: d.update(loss={"rcm": 1e308}), "loss.rcm"),
+    "force onset after the horizon": (
+        lambda d: d["scenario"]["force"].update(t_on=0.1),
+        "scenario.force.t_on",
     ),
 }
 
@@ -774,3 +798,20 @@ def test_argparse_mistakes_give_one_line(argv, tmp_path, capsys):
     assert status == 2
     assert len(lines) == 1 and lines[0].startswith("rcm-jax") and "error:" in lines[0], lines
     assert tree(tmp_path) == before
+
+
+def test_the_default_tuning_file_is_consistent():
+    # defaults that contradicted each other (horizon 2 s = settle_time 2 s: an empty loss
+    # window) are fixed: an empty tuning file loads
+    cfg = load_tune_config({})
+    assert cfg.horizon > cfg.scenario["timing"]["settle_time"]
+
+
+def test_a_name_from_the_file_must_be_a_folder_name(tmp_path, capsys):
+    # `...toml` would make the store results/.. (sweep) and results/simulate/.. (simulate)
+    doc = sweep_doc()
+    del doc["sweep"]["name"]
+    path = write_doc(tmp_path / "...toml", doc)
+    refused(capsys, ["sweep", path], "sweep.name", source=path, root=tmp_path)
+    scen = write_doc(tmp_path / "..toml", {"timing": dict(TINY_TIMING)})
+    refused(capsys, ["simulate", scen], "--out", source=scen, root=tmp_path)

@@ -534,7 +534,10 @@ def test_simulate_batch_under_an_outer_jit_traces_again_for_new_shapes():
     trace's tracers, or the second trace fails with UnexpectedTracerError."""
     for cached in (sim.default_params, sim.consistent_inertials, sim.base_mjx_model_of):
         cached.cache_clear()
-    sc = _scenario(timing={"duration": 0.005, "log_every": 1}, **_force("constant", t_on=0.0))
+    sc = _scenario(
+        timing={"duration": 0.005, "log_every": 1, "settle_time": 0.0},
+        **_force("constant", t_on=0.0),
+    )
     run = jax.jit(sim.simulate_batch)
     two = run(sim.tile(sc, 2))
     three = run(sim.tile(sc, 3))

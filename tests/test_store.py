@@ -298,8 +298,10 @@ def test_without_meta_the_same_sweep_file_rebuilds_it_from_the_chunks(ref, tmp_p
         lambda b: b"",  # emptied
         lambda b: b"[1, 2, 3]\n",  # JSON, not a table
         lambda b: b"\xff\xfe\x00garbage",  # not UTF-8
+        lambda b: b.replace(b'"runs": [', b'"runs": 5, "x": [', 1),  # runs not a list
+        lambda b: b"[" * 100_000 + b"]" * 100_000,  # nested past the JSON parser's recursion
     ],
-    ids=["truncated", "empty", "not-a-table", "not-utf8"],
+    ids=["truncated", "empty", "not-a-table", "not-utf8", "runs-not-a-list", "nested"],
 )
 def test_a_damaged_meta_is_set_aside_and_rebuilt(ref, tmp_path, damaged):
     out = _copy(ref, tmp_path)
@@ -594,9 +596,7 @@ def test_a_checkpoint_of_another_tuning_file_is_refused(tuned, tmp_path):
 
 def test_a_checkpoint_of_other_code_is_refused(tuned, tmp_path):
     path = _ckpt_copy(tuned, tmp_path)
-    theta = tuned.result["theta"]
-    template = dict(theta=theta, best_theta=theta, opt=tune_run.optimizer(tuned.cfg).init(theta))
-    state = tune_run.load_checkpoint(path, template)
+    state = tune_run.load_checkpoint(path, tune_run.initial_state(tuned.cfg))
     assert state["step"] == 2
     state["code_hash"] = "0" * 16
     tune_run.save_checkpoint(path, state)
@@ -604,4 +604,69 @@ def test_a_checkpoint_of_other_code_is_refused(tuned, tmp_path):
     with pytest.raises(ValueError, match=rf"{re.escape(str(path))}: .*other rcm_jax code"):
         tune_run.run_tuning(tuned.cfg, checkpoint=path, log=_quiet)
     assert path.read_bytes() == saved
+    assert not (tmp_path / "damaged").exists()
+
+
+# --------------------------------------------------------------------------------------------
+# chunk sizes, stale derived files, plotting a store
+
+
+def test_without_meta_another_chunk_size_is_refused_not_recomputed(ref, tmp_path):
+    # with meta.json the same --chunk mismatch is refused; without it the chunks' own size rules
+    out = _copy(ref, tmp_path)
+    (out / "meta.json").unlink()
+    before = _snapshot(out)
+    with pytest.raises(ValueError, match="was run with chunk = 1; resume with the same chunk"):
+        _run(ref.sweep, out, chunk=2)
+    assert _snapshot(out) == before  # nothing set aside as "misplaced"
+
+
+def test_a_chunk_never_holds_more_members_than_the_sweep(tmp_path):
+    """--chunk 10**6 for 8 members is a chunk of 8 (no padding to a million rollouts), and a
+    chunk whose trajectories exceed the memory limit is refused before anything compiles."""
+    text = STORE.replace("duration = 0.1\nlog_every = 10", "duration = 800.0\nlog_every = 1")
+    path = tmp_path / "long.toml"
+    path.write_text(text)
+    sweep = sw.load_sweep(path)  # 8 members x 800000 steps: within the step and store limits
+    # 3 x 8 x 800000 samples x 65 words x 4 bytes = 4.99 GB
+    with pytest.raises(ValueError, match=r"a chunk of 8 members needs about 4\.99 GB"):
+        _run(sweep, tmp_path / "out", chunk=10**6)
+    assert not (tmp_path / "out" / "chunks").exists()
+
+
+def test_derived_files_no_chunk_backs_are_set_aside(ref, tmp_path):
+    # a store whose chunks and meta.json were removed by hand keeps no old table or traces
+    out = _copy(ref, tmp_path)
+    shutil.rmtree(out / "chunks")
+    (out / "meta.json").unlink()
+    old_csv, old_arrays = (out / "members.csv").read_bytes(), (out / "arrays.npz").read_bytes()
+    result, lines = _run(ref.sweep, out, max_chunks=1)
+    assert not result["complete"]
+    kept = {p.name.split(".")[0]: p.read_bytes() for p in (out / "damaged").iterdir()}
+    assert kept == {"members": old_csv, "arrays": old_arrays}
+    assert sum("not backed by the store's chunks" in line for line in lines) == 2
+    assert not (out / "arrays.npz").exists()  # incomplete: no traces of the old run
+    header, rows = sw.read_table(out / "members.csv")
+    assert [r[0] for r in rows] == ["0"]  # the one chunk this run made
+
+
+def test_a_store_run_with_raised_limits_can_be_plotted(tmp_path):
+    # plotting reads the store's own sweep.toml without the default limits of a new run
+    from rcm_jax.apps.sweep import store as st
+
+    text = STORE.replace("trace_points = 5", "trace_points = 5\nrepeat = 20000")
+    (tmp_path / "sweep.toml").write_text(text)
+    (tmp_path / "meta.json").write_text(json.dumps({"sweep": "store"}))
+    with pytest.raises(ValueError, match="--max-members"):
+        sw.load_sweep(tmp_path / "sweep.toml")  # 160000 members: above the default 1e5
+    assert st.store_sweep(tmp_path).n_members == 8 * 20000
+
+
+def test_a_checkpoint_of_a_tuning_file_with_other_gains_is_refused_not_repaired(tuned, tmp_path):
+    # its layout differs too (other tune.params): still refused by its hash, never set aside
+    path = _ckpt_copy(tuned, tmp_path)
+    other = tune.load_tune_config(_tune_doc(params=["K_0", "K_rcm"]))
+    with pytest.raises(ValueError, match="another tuning file"):
+        tune_run.run_tuning(other, checkpoint=path, log=_quiet)
+    assert path.read_bytes() == tuned.ckpt.read_bytes()
     assert not (tmp_path / "damaged").exists()

@@ -116,8 +116,10 @@ def _cmd_simulate(args) -> int:
 
     from rcm_jax.apps.files import atomic_write, check_output_dir
     from rcm_jax.apps.progress import TextBar
+    from rcm_jax.apps.sweep.spec import NAME
     from rcm_jax.core.params import lwr4plus
     from rcm_jax.loop import progress
+    from rcm_jax.loop.inputs import InputError
     from rcm_jax.loop.metrics import empty_windows, trajectory_metrics
     from rcm_jax.loop.scenario import load_scenario
     from rcm_jax.loop.sim import simulate
@@ -126,6 +128,11 @@ def _cmd_simulate(args) -> int:
     if args.backend:
         sc = sc.replace(backend=args.backend)
     stem = Path(args.scenario).stem
+    if args.out is None and not NAME.fullmatch(stem):
+        raise InputError(
+            f"{args.scenario}: its name {stem!r} is not a plain folder name for "
+            "results/simulate/<name>; give --out"
+        )
     out = check_output_dir(
         args.out if args.out is not None else Path("results") / "simulate" / stem
     )

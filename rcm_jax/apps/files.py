@@ -195,7 +195,7 @@ def load_checked_npz(path: str | Path, key: str) -> tuple[dict, dict]:
         raise DamagedFileError("checksum mismatch: its contents were changed or damaged")
     try:
         doc = json.loads(meta.tobytes())
-    except ValueError:
+    except (ValueError, RecursionError):
         raise DamagedFileError(f"its {key} is not JSON") from None
     if not isinstance(doc, dict):
         raise DamagedFileError(f"its {key} is not a table")

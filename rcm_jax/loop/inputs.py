@@ -25,10 +25,12 @@ class InputError(ValueError):
     expected. Nothing has been computed or written when it is raised."""
 
 
-def read_text(path: str | os.PathLike, source: str | None = None) -> str:
+def read_text(
+    path: str | os.PathLike, source: str | None = None, max_bytes: int | None = MAX_INPUT_BYTES
+) -> str:
     """The text of the file `path`, refused with an `InputError` naming `source` (default: the
-    path) unless it is an existing regular file of at most `MAX_INPUT_BYTES` bytes of UTF-8
-    text (a leading byte-order mark is dropped)."""
+    path) unless it is an existing regular file of at most `max_bytes` bytes (None: any size,
+    for files a command wrote itself) of UTF-8 text (a leading byte-order mark is dropped)."""
     if path is None or str(path) == "":
         raise InputError(f"{source or 'input'}: expected a file name, got an empty string")
     p = Path(path)
@@ -45,17 +47,16 @@ def read_text(path: str | os.PathLike, source: str | None = None) -> str:
         raise InputError(f"{where}: is a directory, expected a file")
     if not stat.S_ISREG(st.st_mode):
         raise InputError(f"{where}: is not a regular file (a device, FIFO or socket)")
-    if st.st_size > MAX_INPUT_BYTES:
-        raise InputError(
-            f"{where}: {st.st_size} bytes, expected a text file of at most {MAX_INPUT_BYTES}"
-        )
+    limit = max_bytes if max_bytes is not None else st.st_size
+    if st.st_size > limit:
+        raise InputError(f"{where}: {st.st_size} bytes, expected a text file of at most {limit}")
     try:
         with open(p, "rb") as fh:
-            data = fh.read(MAX_INPUT_BYTES + 1)
+            data = fh.read(limit + 1)
     except OSError as err:
         raise InputError(f"{where}: cannot be read ({err.strerror})") from None
-    if len(data) > MAX_INPUT_BYTES:
-        raise InputError(f"{where}: expected a text file of at most {MAX_INPUT_BYTES} bytes")
+    if len(data) > limit:
+        raise InputError(f"{where}: expected a text file of at most {limit} bytes")
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as err:
@@ -72,7 +73,7 @@ def parse_toml(text: str, source: str) -> dict:
     than the parser can follow)."""
     try:
         return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
+    except (tomllib.TOMLDecodeError, ValueError) as err:
         raise InputError(f"{source}: not valid TOML: {err}") from None
     except RecursionError:
         raise InputError(f"{source}: not valid TOML: arrays or tables nested too deep") from None

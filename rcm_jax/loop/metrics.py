@@ -6,8 +6,9 @@ window holds no sample is NaN ("no data", never 0.0); `empty_windows` names them
 
 A member is `diverged` when its state left physical bounds: the step's own flag (a non-finite
 state, a joint beyond `step.DIVERGED_Q`), any non-finite joint angle, velocity, force estimate or
-RCM error, a joint speed above `MAX_JOINT_SPEED`, or an RCM error above `MAX_RCM_ERROR` (the
-trocar is then no longer on the tool).
+RCM error, a joint speed above `MAX_JOINT_SPEED`, or an RCM error grown more than
+`MAX_RCM_ERROR` above its first logged value (the trocar is then no longer on the tool; an
+approach from afar may start further off).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from rcm_jax.loop.scenario import Scenario
 from rcm_jax.loop.sim import Trajectory
 
 MAX_LAG_S = 0.5  # s, largest estimation lag searched
-MAX_RCM_ERROR = 0.5  # m, above the tool's length (0.308 m from P6 to P7): the RCM is lost
+MAX_RCM_ERROR = 0.5  # m of growth, above the tool's length (0.308 m, P6 to P7): the RCM is lost
 MAX_JOINT_SPEED = 100.0  # rad/s, 50x the LWR 4+'s joint speed limits
 RCM_WINDOW = ("rcm_error_max", "rcm_error_rms", "contact_force_rms", "contact_force_peak")
 ESTIMATION_WINDOW = (
@@ -126,8 +127,10 @@ def trajectory_metrics(traj: Trajectory, sc: Scenario, q_min, q_max) -> Metrics:
         & jnp.all(jnp.isfinite(traj.f_hat))
         & jnp.all(jnp.isfinite(traj.e_rcm))
     )
+    # the RCM error may start large (an approach from q0 = 0 begins 1.2 m off the trocar): lost
+    # is growing more than MAX_RCM_ERROR beyond where it began
     bounded = (jnp.max(jnp.abs(traj.qd)) <= MAX_JOINT_SPEED) & (
-        jnp.max(traj.e_rcm) <= MAX_RCM_ERROR
+        jnp.max(traj.e_rcm) <= traj.e_rcm[0] + MAX_RCM_ERROR
     )
     diverged = traj.diverged[-1] | ~finite | ~bounded
     return Metrics(

@@ -185,7 +185,7 @@ FIELDS: tuple[Field, ...] = (
     Field("observer", "K_0", "float", (7,), _T["K_0"], "1/s", "K_0", "pos", to="K_0"),
     # timing: the program's step, length and logging stride; metrics start at settle_time
     Field("timing", "dt", "float", (), 1e-3, "s", "time step", "pos", to="dt", static=True,
-          high=0.1),
+          high=0.1, low=1e-7),
     Field("timing", "substeps", "int", (), 1, "-", "physics substeps", "pos",
           to="n_substeps", static=True, high=1000),
     Field("timing", "duration", "float", (), 10.0, "s", "duration", "pos", to="duration",

@@ -160,9 +160,14 @@ def _checked_table(path: Path, sweep) -> tuple[list[str], list[list[str]]]:
     from rcm_jax.apps.sweep import metric_columns
     from rcm_jax.loop.inputs import InputError, read_text
 
-    text = read_text(path, str(path))
+    text = read_text(path, str(path), max_bytes=None)
     header, rows = read_table_text(text)
     want = ["index", *(a.field for a in sweep.axes), "seed", *metric_columns()]
+    numeric = [
+        j
+        for j, name in enumerate(want[:-1])  # the last column is diverged (true / false)
+        if j > len(sweep.axes) or j == 0 or schema.field(name).kind in ("float", "int")
+    ]
     fix = "run the sweep again to rebuild it from the chunks"
     if header != want:
         raise InputError(f"{path}: damaged (its columns are not the sweep's); {fix}")
@@ -172,8 +177,8 @@ def _checked_table(path: Path, sweep) -> tuple[list[str], list[list[str]]]:
         if len(r) != len(want):
             raise InputError(f"{path}: damaged (row {i + 1} has {len(r)} cells); {fix}")
         try:
-            for cell in r[:-1]:
-                [float(x) for x in cell.split(";")]
+            for j in numeric:
+                [float(x) for x in r[j].split(";")]
         except ValueError:
             raise InputError(f"{path}: damaged (row {i + 1} holds a non-number); {fix}") from None
     return header, rows

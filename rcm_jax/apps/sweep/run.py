@@ -21,7 +21,7 @@ from rcm_jax.apps.sweep import execute, store
 from rcm_jax.apps.sweep.members import member_scenario, member_seeds
 from rcm_jax.apps.sweep.progress import Progress
 from rcm_jax.apps.sweep.spec import Sweep, points
-from rcm_jax.loop import progress
+from rcm_jax.loop import budget, progress
 from rcm_jax.loop.inputs import InputError
 
 
@@ -58,13 +58,27 @@ def run_sweep(
 
 def _run_locked(sweep, out, chunk, max_chunks, n_devices, log, stream, primary) -> dict:
     n_dev = n_devices or jax.device_count()
-    meta_path = out / "meta.json"
-    meta = store.read_meta(out, log=log)
-    size = store.check_resumable(out, meta, sweep, chunk) if meta is not None else chunk
-    size, trusted = store.scan_chunks(out, sweep, size, log=log)
-    if size is None:
-        size = execute.default_chunk(sweep, n_dev)
     n = sweep.n_members
+    chunk = min(chunk, n) if chunk is not None else None  # never more members than the sweep
+    meta_path = out / "meta.json"
+    if primary:  # only the lock holder reads, repairs and judges the store
+        meta = store.read_meta(out, log=log)
+        size = store.check_resumable(out, meta, sweep, chunk) if meta is not None else None
+        size, trusted = store.scan_chunks(out, sweep, size, log=log)
+        if meta is None and chunk is not None and size is not None and size != chunk:
+            raise ValueError(f"{out}: was run with chunk = {size}; resume with the same chunk")
+    else:
+        meta, size, trusted = None, None, {}
+    size, trusted = _agree(size, trusted)
+    if size is None:
+        size = chunk or execute.default_chunk(sweep, n_dev)
+    chunk_bytes = 3 * size * budget.trajectory_bytes(sweep.base["timing"])  # as per_member_bytes
+    if chunk_bytes > sweep.limits.max_bytes:
+        raise InputError(
+            f"{out}: a chunk of {size} members needs about {chunk_bytes / 1e9:.3g} GB of device "
+            f"memory, above the limit of {sweep.limits.max_bytes / 1e9:.3g} GB; choose a smaller "
+            "--chunk (or sweep.chunk), or raise --max-gb"
+        )
     n_chunks = math.ceil(n / size)
     meta = store.rebuilt_meta(meta, sweep, size, n_chunks, trusted)
     pts = points(sweep)
@@ -73,12 +87,14 @@ def _run_locked(sweep, out, chunk, max_chunks, n_devices, log, stream, primary) 
     run = store.run_record(n_dev)
     meta["runs"].append(run)
     if primary:  # the chunk size is on disk before any chunk is: a resume reads the same one
+        store.set_aside_stale(out, sweep, trusted, n_chunks, log=log)
         (out / "chunks").mkdir(parents=True, exist_ok=True)
         atomic_write(out / "sweep.toml", sweep.text)
         if sweep.gains_text is not None:
             atomic_write(out / "gains.toml", sweep.gains_text)
         store.write_meta(meta_path, meta)
     done = set(trusted)
+    rows: dict = {}  # members.csv rows of the chunks read so far
     inputs = execute.chunk_inputs(sweep, size, n_dev)
     trace_t = inputs.trace_idx * tim["dt"] * tim["log_every"]
     bar = Progress(sweep.name, n_chunks, len(done), size, n_steps, stream=stream)
@@ -102,12 +118,13 @@ def _run_locked(sweep, out, chunk, max_chunks, n_devices, log, stream, primary) 
             ]
             progress.set_reporter(lambda f: bar.draw(min(f, 1.0)))
             m, kept = execute.run_chunk(inputs, members)
+            done.add(ci)
             if primary:
                 arrays = store.chunk_arrays(idx, seeds, m, kept, trace_t)
                 prov = store.chunk_provenance(sweep, ci, size, run["id"])
                 store.save_chunk(store.chunk_path(out, ci), arrays, prov)
-                done.add(ci)
-                store.write_table(sweep, out, done)
+                rows[ci] = store.chunk_rows(sweep, arrays, pts)
+                store.write_table(sweep, out, done, rows)
             bar.chunk_done(time.perf_counter() - t0, first)
             first = False
             ran += 1
@@ -131,7 +148,7 @@ def _run_locked(sweep, out, chunk, max_chunks, n_devices, log, stream, primary) 
             run["env_steps_per_s"] = bar.env_steps_per_s
         store.write_meta(meta_path, meta)
         if done:  # rebuilt from the chunks: a deleted or edited members.csv is repaired
-            store.write_table(sweep, out, done)
+            store.write_table(sweep, out, done, rows)
         if complete:
             store.write_arrays(out, done)
     log(
@@ -143,3 +160,24 @@ def _run_locked(sweep, out, chunk, max_chunks, n_devices, log, stream, primary) 
         if note:
             log(f"sweep {sweep.name}: {note}")
     return dict(out=out, complete=complete, chunks=n_chunks, ran=ran, chunk=size, run=run)
+
+
+def _agree(size, trusted):
+    """(chunk size, trusted chunks) as process 0 found them, on every process of a multi-host
+    run (the others neither read nor repair the store), so that all run the same chunks."""
+    if jax.process_count() == 1:
+        return size, trusted
+    import numpy as np
+    from jax.experimental import multihost_utils
+
+    mask = np.zeros(int(2**20), np.int8)  # up to 2**20 chunks
+    for i in trusted:
+        mask[i] = 1
+    got = multihost_utils.broadcast_one_to_all(
+        {"size": np.int64(size if size is not None else -1), "mask": mask}
+    )
+    if jax.process_index() == 0:
+        return size, trusted
+    size = int(got["size"])
+    trusted = {int(i): None for i in np.flatnonzero(np.asarray(got["mask"]))}
+    return (size if size > 0 else None), trusted

@@ -43,6 +43,8 @@ _SWEEP_KEYS = {
 }
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")  # a store's folder name under results/
 MAX_TRACE_POINTS = 100_000
+MAX_MEMORY_MB = 1e7  # 10 TB: a chunk's memory budget beyond any machine
+MAX_FULL_CHECKS = 1000  # distinct values of one axis validated one by one (see _check_members)
 # the fields that the reachability check couples (every other check reads one field at a time)
 REACH_FIELDS = ("task.trocar_world", "task.lambda0", "task.gamma_deg")
 
@@ -102,6 +104,7 @@ class Sweep:
     text: str  # the file as given
     digest: str  # hash of the parsed content (with the gains fragment merged)
     gains_text: str | None = None  # the gains fragment as given, stored as gains.toml
+    limits: Limits = DEFAULT_LIMITS  # what it was loaded with; the run keeps to them too
 
     @property
     def n_points(self) -> int:
@@ -241,9 +244,10 @@ def _check_sweep_table(sw, source: str, limits: Limits) -> None:
             raise InputError(f"{source}: sweep.{key}: expected an integer >= 0, got {sw[key]}")
     if sw.get("seed", 0) > 2**31 - 1:
         raise InputError(f"{source}: sweep.seed: expected an integer < 2**31, got {sw['seed']}")
-    if "memory_mb" in sw and not (math.isfinite(sw["memory_mb"]) and sw["memory_mb"] > 0):
+    if "memory_mb" in sw and not (0 < sw["memory_mb"] <= MAX_MEMORY_MB):
         raise InputError(
-            f"{source}: sweep.memory_mb: expected a finite number > 0, got {sw['memory_mb']}"
+            f"{source}: sweep.memory_mb: expected a number in (0, {MAX_MEMORY_MB:g}], "
+            f"got {sw['memory_mb']}"
         )
     if mode == "random" and "samples" not in sw:
         raise InputError(f"{source}: sweep.samples: random mode needs the number of points")
@@ -263,12 +267,20 @@ def _check_members(sweep: Sweep, pts: list[dict], source: str, limits: Limits) -
     fields, for each distinct combination of the varied fields it reads."""
     base = sweep.base
     for a in sweep.axes:
-        if a.values is not None:
-            values = a.values
-        elif sweep.mode == "random":
+        if a.values is None:  # a range: every check of one field is monotone in its value
             values = (a.low, a.high)
-        else:
-            values = a.grid()
+        elif len(a.values) <= MAX_FULL_CHECKS or not _numeric(a.values):
+            values = a.values
+        else:  # many numbers: each checked as the field, the cross checks at the extremes
+            f = schema.field(a.field)
+            for v in a.values:
+                try:
+                    f.check_value(field_value(a.field, v), "scenario: " + a.field)
+                except ValueError as err:
+                    i = next((i for i, p in enumerate(pts) if p[a.field] == v), None)
+                    raise InputError(f"{source}: member {i} ({a.field} = {v!r}): {err}") from None
+            arr = np.asarray([field_value(a.field, v) for v in a.values], np.float64)
+            values = [arr.min(axis=0).tolist(), arr.max(axis=0).tolist()]
         seen = set()
         for v in values:
             key = json.dumps(v, default=str)
@@ -299,6 +311,15 @@ def _check_members(sweep: Sweep, pts: list[dict], source: str, limits: Limits) -
         except ValueError as err:
             shown_point = ", ".join(f"{k} = {v!r}" for k, v in p.items())
             raise InputError(f"{source}: member {i} ({shown_point}): {err}") from None
+
+
+def _numeric(values) -> bool:
+    """Whether every value is a number or a flat list of numbers (no bool, no string)."""
+
+    def number(x):
+        return isinstance(x, int | float) and not isinstance(x, bool)
+
+    return all(number(v) or (isinstance(v, list) and all(map(number, v))) for v in values)
 
 
 def sweep_size(sweep: Sweep) -> budget.RunSize:
@@ -366,8 +387,14 @@ def load_sweep(
     for i, p in enumerate(plots):
         _check_plot(p, fields, f"{source}: plot[{i}]")
     digest = hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+    derived = name or sw.get("name") or (Path(path).stem if path is not None else "sweep")
+    if not NAME.fullmatch(derived):
+        raise InputError(
+            f"{source}: the store's name {derived!r} (the file's name) is not a plain folder "
+            "name; set sweep.name"
+        )
     sweep = Sweep(
-        name=name or sw.get("name") or (Path(path).stem if path is not None else "sweep"),
+        name=derived,
         mode=mode,
         samples=sw.get("samples", 0),
         repeat=sw.get("repeat", 1),
@@ -383,6 +410,7 @@ def load_sweep(
         text=text,
         digest=digest[:16],
         gains_text=gains_text,
+        limits=limits,
     )
     if sweep.n_members < 1:
         raise InputError(f"{source}: the sweep has no members")
@@ -403,15 +431,12 @@ def _check_plot(p: dict, fields: set, where: str):
     if set(p) - known:
         raise InputError(f"{where}: unknown key(s) {sorted(set(p) - known)}")
     need = ("x", "y") if kind == "heatmap" else ("x",)
-    for k in need:
-        if not isinstance(p.get(k), str) or p.get(k) not in fields:
+    numeric = sorted(f for f in fields if schema.field(f).kind in ("float", "int"))
+    for k in (*need, *(("group",) if "group" in p else ())):
+        if not isinstance(p.get(k), str) or p.get(k) not in numeric:
             raise InputError(
-                f"{where}.{k}: expected a varied field {sorted(fields)}, got {p.get(k)!r}"
+                f"{where}.{k}: expected a varied numeric field {numeric}, got {shown(p.get(k))}"
             )
-    if "group" in p and (not isinstance(p["group"], str) or p["group"] not in fields):
-        raise InputError(
-            f"{where}.group: expected a varied field {sorted(fields)}, got {p['group']!r}"
-        )
     metric = p.get("metric")
     if not isinstance(metric, str) or metric not in metric_columns():
         raise InputError(f"{where}.metric: expected one of {metric_columns()}, got {metric!r}")

@@ -21,6 +21,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import os
 import secrets
 import time
@@ -38,7 +39,10 @@ from rcm_jax.apps.files import (
     set_aside,
 )
 from rcm_jax.apps.sweep.spec import METRIC_FIELDS, Sweep, load_sweep, metric_columns, points
+from rcm_jax.loop.budget import Limits
 from rcm_jax.loop.inputs import InputError, read_text
+
+NO_LIMITS = Limits(math.inf, math.inf, math.inf)
 
 
 def now() -> str:
@@ -116,15 +120,19 @@ def read_meta(out: Path, log=print) -> dict | None:
     if not (path.exists() or path.is_symlink()):
         return None
     try:
-        meta = json.loads(read_text(path))  # a regular UTF-8 file of at most 1 MiB
+        meta = json.loads(read_text(path, max_bytes=None))  # a regular UTF-8 file
         if not isinstance(meta, dict):
             raise ValueError("not a table")
         for key in ("sweep_hash", "code_hash", "chunk", "runs"):
             if key not in meta:
                 raise ValueError(f"no {key}")
-        if not isinstance(meta["chunk"], int) or meta["chunk"] < 1:
+        if not isinstance(meta["chunk"], int) or isinstance(meta["chunk"], bool):
+            raise ValueError("chunk is not an integer")
+        if meta["chunk"] < 1:
             raise ValueError("chunk is not a positive integer")
-    except (ValueError, UnicodeDecodeError) as err:
+        if not isinstance(meta["runs"], list) or not all(isinstance(r, dict) for r in meta["runs"]):
+            raise ValueError("runs is not a list of tables")
+    except (ValueError, RecursionError) as err:
         set_aside(path, f"damaged ({err})", then="it is rebuilt from the chunks", log=log)
         return None
     return meta
@@ -240,6 +248,23 @@ def scan_chunks(out: Path, sweep: Sweep, size: int | None, log=print) -> tuple[i
     return size, trusted
 
 
+def set_aside_stale(out: Path, sweep: Sweep, trusted: dict, n_chunks: int, log=print) -> None:
+    """Set aside the derived files that no trusted chunk backs: arrays.npz of an incomplete
+    store, members.csv of a store without chunks, a gains.toml this sweep does not use (a folder
+    reused after its chunks were removed by hand)."""
+    stale = []
+    if len(trusted) < n_chunks:
+        stale.append("arrays.npz")
+    if not trusted:
+        stale.append("members.csv")
+    if sweep.gains_text is None:
+        stale.append("gains.toml")
+    for name in stale:
+        path = Path(out) / name
+        if path.exists() or path.is_symlink():
+            set_aside(path, "not backed by the store's chunks", then="it is rebuilt", log=log)
+
+
 def rebuilt_meta(meta: dict | None, sweep: Sweep, size: int, n_chunks: int, trusted: dict) -> dict:
     """meta.json rebuilt from the chunks: progress (`done_chunks`, `complete`, each run's
     `chunks_done`) recounted from the trusted chunks' provenance; the record of earlier runs
@@ -308,32 +333,46 @@ def format_value(v) -> str:
     return str(v)
 
 
-def write_table(sweep: Sweep, out: Path, chunks):
-    """members.csv from the completed chunks (numbers): one row per member, sorted by index."""
-    chunks = load_chunks(out, chunks)
-    pts = points(sweep)
+def table_header(sweep: Sweep) -> list[str]:
+    """The columns of members.csv."""
+    return ["index", *(a.field for a in sweep.axes), "seed", *metric_columns()]
+
+
+def chunk_rows(sweep: Sweep, arrays: dict, pts: list[dict]) -> list[tuple[int, list[str]]]:
+    """(index, row) of members.csv for each member of one chunk's `arrays`."""
     fields = [a.field for a in sweep.axes]
-    header = ["index", *fields, "seed", *metric_columns()]
     rows = []
-    for c in chunks:
-        for j, i in enumerate(c["index"]):
-            i = int(i)
-            seed = int(c["seed"][j])
-            row = [str(i), *(format_value(pts[i][f]) for f in fields), str(seed)]
-            for f in METRIC_FIELDS:
-                v = c[f"metric_{f}"][j]
-                if f == "estimation_rms_axis_rel":
-                    row += [repr(float(x)) for x in v]
-                elif f == "diverged":
-                    row.append(str(bool(v)).lower())
-                else:
-                    row.append(repr(float(v)))
-            rows.append((i, row))
-    rows.sort(key=lambda r: r[0])
+    for j, i in enumerate(arrays["index"]):
+        i = int(i)
+        seed = int(arrays["seed"][j])
+        row = [str(i), *(format_value(pts[i][f]) for f in fields), str(seed)]
+        for f in METRIC_FIELDS:
+            v = arrays[f"metric_{f}"][j]
+            if f == "estimation_rms_axis_rel":
+                row += [repr(float(x)) for x in v]
+            elif f == "diverged":
+                row.append(str(bool(v)).lower())
+            else:
+                row.append(repr(float(v)))
+        rows.append((i, row))
+    return rows
+
+
+def write_table(sweep: Sweep, out: Path, chunks, rows: dict | None = None):
+    """members.csv from the completed chunks (numbers): one row per member, sorted by index.
+    `rows` ({chunk: `chunk_rows`}) caches the rows of chunks already read, so that a run
+    rewriting the table after every chunk reads each chunk once; missing ones are read."""
+    rows = {} if rows is None else rows
+    pts = None
+    for i in sorted(chunks):
+        if i not in rows:
+            pts = pts if pts is not None else points(sweep)
+            rows[i] = chunk_rows(sweep, load_chunks(out, [i])[0], pts)
+    ordered = sorted((r for i in chunks for r in rows[i]), key=lambda r: r[0])
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    w.writerows(r for _, r in rows)
+    w.writerow(table_header(sweep))
+    w.writerows(r for _, r in ordered)
     atomic_write(out / "members.csv", buf.getvalue().encode())
 
 
@@ -353,7 +392,7 @@ def write_arrays(out: Path, chunks):
 
 def read_table(path: str | Path) -> tuple[list[str], list[list[str]]]:
     """(header, rows) of a members.csv, every cell a string."""
-    return read_table_text(read_text(path))
+    return read_table_text(read_text(path, max_bytes=None))
 
 
 def read_table_text(text: str) -> tuple[list[str], list[list[str]]]:
@@ -371,14 +410,17 @@ def store_sweep(out: str | Path) -> Sweep:
     if not (out / "sweep.toml").exists() or not (out / "meta.json").exists():
         raise FileNotFoundError(f"{out}: not a sweep result directory (no sweep.toml/meta.json)")
     try:
-        meta = json.loads(read_text(out / "meta.json"))
+        meta = json.loads(read_text(out / "meta.json", max_bytes=None))
         if not isinstance(meta, dict) or not isinstance(meta.get("sweep"), str):
             raise ValueError("no sweep name")
-    except ValueError as err:
+    except (ValueError, RecursionError) as err:
         raise InputError(
             f"{out / 'meta.json'}: damaged ({err}); run the sweep again to rebuild it"
         ) from None
     gains = out / "gains.toml"
     return load_sweep(
-        out / "sweep.toml", name=meta["sweep"], gains=gains if gains.exists() else None
+        out / "sweep.toml",
+        name=meta["sweep"],
+        gains=gains if gains.exists() else None,
+        limits=NO_LIMITS,  # it ran (perhaps with raised limits): reading it allocates nothing
     )

@@ -29,7 +29,7 @@ _TUNE_SCHEMA = {
     "clip_norm": ("float", (), 1.0, "pos", None),
     "eval_every": ("int", (), 5, "pos", 100_000),
     "patience": ("int", (), 4, "pos", 100_000),
-    "horizon": ("float", (), 2.0, "pos", 1e6),  # s, as timing.duration
+    "horizon": ("float", (), 4.0, "pos", 1e6),  # s: after the default settle_time of 2 s
     "seed": ("int", (), 0, "nonneg", 2**31 - 1),
 }
 _SET_SCHEMA = {
@@ -152,6 +152,11 @@ def load_tune_config(
         raise InputError(
             f"{source}: scenario.timing.settle_time ({scen['timing']['settle_time']} s) must "
             f"lie before tune.horizon ({tune['horizon']} s): the loss's window would be empty"
+        )
+    if scen["force"]["t_on"] >= tune["horizon"]:
+        raise InputError(
+            f"{source}: scenario.force.t_on ({scen['force']['t_on']} s) must lie before "
+            f"tune.horizon ({tune['horizon']} s): the estimation term's window would be empty"
         )
     members = sset["n_train"] + sset["n_val"]
     horizon = dict(scen, timing=dict(scen["timing"], duration=tune["horizon"]))

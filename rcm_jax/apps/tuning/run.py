@@ -77,8 +77,18 @@ def save_checkpoint(path: Path, state: dict) -> None:
 def load_checkpoint(path: Path, template: dict) -> dict:
     """The state saved by `save_checkpoint`, its arrays laid out as `template`'s (the fresh
     state of the same tuning file, `initial_state`); DamagedCheckpointError saying why it
-    cannot be trusted."""
+    cannot be trusted; ValueError if it is sound but belongs to another tuning file (its hash)
+    or other code."""
     arrays, doc = load_checked_npz(path, STATE_KEY)
+    # whose it is, before its layout: another tuning file's checkpoint is refused, not repaired
+    if doc.get("hash") != template["hash"]:
+        raise ValueError(f"{path}: checkpoint belongs to another tuning file; remove it")
+    if doc.get("code_hash") != template["code_hash"]:
+        raise ValueError(
+            f"{path}: checkpoint was written by other rcm_jax code (code hash "
+            f"{doc.get('code_hash')}, this code {template['code_hash']}); resuming "
+            "would mix two versions of the loss: remove it to start again"
+        )
     state = dict(doc)
     leaves, treedef = jax.tree_util.tree_flatten(template["opt"])
     for key in ("theta", "best_theta"):
@@ -154,14 +164,6 @@ def run_tuning(
         except DamagedCheckpointError as err:
             set_aside(ckpt, str(err), then="tuning starts again from step 0", log=log)
     if saved is not None:
-        if saved.get("hash") != cfg.source_hash:
-            raise ValueError(f"{ckpt}: checkpoint belongs to another tuning file; remove it")
-        if saved.get("code_hash") != (this_code := provenance.code_digest(*provenance.TUNING_CODE)):
-            raise ValueError(
-                f"{ckpt}: checkpoint was written by other rcm_jax code (code hash "
-                f"{saved.get('code_hash')}, this code {this_code}); resuming "
-                "would mix two versions of the loss: remove it to start again"
-            )
         state = saved
         log(f"resuming from {ckpt} at step {state['step']}")
     t_start = time.perf_counter() - state["wall_s"]
