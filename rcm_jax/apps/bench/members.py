@@ -24,7 +24,12 @@ def thesis_members(
         {
             "task": {"q0": list(Q_CONV)},
             "force": {"kind": "sine", "amplitude": 1.0, "frequency": 0.25, "t_on": 0.1},
-            "timing": {"duration": duration, "log_every": log_every, "settle_time": 0.1},
+            # metrics from 0.1 s; a shorter run (a smoke test) keeps its second half
+            "timing": {
+                "duration": duration,
+                "log_every": log_every,
+                "settle_time": min(0.1, duration / 2),
+            },
             "sim": {"backend": backend},
         }
     )
