@@ -85,13 +85,6 @@ def read_toml(path: str | os.PathLike, source: str | None = None) -> tuple[dict,
     return parse_toml(text, source or str(path)), text
 
 
-def require_table(value, where: str) -> dict:
-    """`value` if it is a TOML table, else an `InputError` saying that `where` must be one."""
-    if not isinstance(value, dict):
-        raise InputError(f"{where} must be a table, got {shown(value)}")
-    return value
-
-
 def shown(value, limit: int = 60) -> str:
     """A short repr of `value` for an error message (long lists and deep nesting cut short)."""
     try:

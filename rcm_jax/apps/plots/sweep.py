@@ -14,7 +14,6 @@ import numpy as np
 
 from rcm_jax.apps.plots.common import plt, save_figure
 from rcm_jax.apps.sweep import store_sweep
-from rcm_jax.apps.sweep.store import read_table_text
 from rcm_jax.loop import schema
 
 
@@ -157,11 +156,10 @@ def _checked_table(path: Path, sweep) -> tuple[list[str], list[list[str]]]:
     """(header, rows) of a store's members.csv, or an InputError naming the file: it must be
     text with the columns of `sweep`, one row per member so far, every varied value and metric a
     number."""
-    from rcm_jax.apps.sweep import metric_columns
-    from rcm_jax.loop.inputs import InputError, read_text
+    from rcm_jax.apps.sweep import metric_columns, read_table
+    from rcm_jax.loop.inputs import InputError
 
-    text = read_text(path, str(path), max_bytes=None)
-    header, rows = read_table_text(text)
+    header, rows = read_table(path)
     want = ["index", *(a.field for a in sweep.axes), "seed", *metric_columns()]
     numeric = [
         j

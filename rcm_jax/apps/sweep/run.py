@@ -65,8 +65,7 @@ def _run_locked(sweep, out, chunk, max_chunks, n_devices, log, stream, primary) 
         meta = store.read_meta(out, log=log)
         size = store.check_resumable(out, meta, sweep, chunk) if meta is not None else None
         size, trusted = store.scan_chunks(out, sweep, size, log=log)
-        if meta is None and chunk is not None and size is not None and size != chunk:
-            raise ValueError(f"{out}: was run with chunk = {size}; resume with the same chunk")
+        store.check_chunk_size(out, size, chunk)  # without meta.json: the chunks' own size
     else:
         meta, size, trusted = None, None, {}
     size, trusted = _agree(size, trusted)

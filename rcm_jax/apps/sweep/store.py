@@ -72,7 +72,6 @@ class ForeignStoreError(ValueError):
     not deleted)."""
 
 
-DamagedChunkError = DamagedFileError  # a chunk file that cannot be trusted
 PROVENANCE_KEY = "__provenance__"
 
 
@@ -138,6 +137,13 @@ def read_meta(out: Path, log=print) -> dict | None:
     return meta
 
 
+def check_chunk_size(out: Path, size: int | None, chunk: int | None) -> None:
+    """ValueError if the store `out`, made with chunks of `size` members (None: not known),
+    is resumed with another `--chunk`."""
+    if chunk is not None and size is not None and chunk != size:
+        raise ValueError(f"{out}: was run with chunk = {size}; resume with the same chunk")
+
+
 def check_resumable(out: Path, meta: dict, sweep: Sweep, chunk: int | None) -> int:
     """The chunk size of an existing store `out` (meta.json `meta`) that `sweep` may resume;
     ValueError if it holds another sweep file's results, other code's, or another chunk size."""
@@ -153,8 +159,7 @@ def check_resumable(out: Path, meta: dict, sweep: Sweep, chunk: int | None) -> i
             "versions: use another --out or remove the directory"
         )
     size = int(meta["chunk"])
-    if chunk is not None and chunk != size:
-        raise ValueError(f"{out}: was run with chunk = {size}; resume with the same chunk")
+    check_chunk_size(out, size, chunk)
     return size
 
 
@@ -177,7 +182,7 @@ def save_chunk(path: Path, arrays: dict, prov: dict) -> None:
 
 
 def read_chunk(path: Path) -> tuple[dict, dict]:
-    """(arrays, provenance) of a chunk file whose checksum holds; DamagedChunkError saying why
+    """(arrays, provenance) of a chunk file whose checksum holds; DamagedFileError saying why
     not (unreadable or truncated, no provenance, numbers changed)."""
     return load_checked_npz(path, PROVENANCE_KEY)
 
@@ -205,7 +210,7 @@ def scan_chunks(out: Path, sweep: Sweep, size: int | None, log=print) -> tuple[i
     for i, path in chunk_files(out).items():
         try:
             arrays, prov = read_chunk(path)
-        except DamagedChunkError as err:
+        except DamagedFileError as err:
             set_aside(path, str(err), log=log)
             continue
         if prov.get("sweep_hash") != sweep.digest or prov.get("code_hash") != this_code:
@@ -303,7 +308,7 @@ def load_chunks(out: Path, chunks) -> list[dict]:
         path = chunk_path(out, i)
         try:
             arrays, _ = read_chunk(path)
-        except DamagedChunkError as err:
+        except DamagedFileError as err:
             raise ValueError(f"{path}: {err}; run the sweep again to recompute it") from None
         loaded.append(arrays)
     return loaded

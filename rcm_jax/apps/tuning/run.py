@@ -56,7 +56,6 @@ CHECKPOINT_FORMAT = 2  # an NPZ of arrays and a JSON state with a checksum (no p
 _JSON_KEYS = ("step", "history", "best_val", "bad_evals", "wall_s", "hash", "code_hash", "val0")
 
 
-DamagedCheckpointError = DamagedFileError  # a checkpoint that cannot be trusted
 STATE_KEY = "__state__"
 
 
@@ -76,7 +75,7 @@ def save_checkpoint(path: Path, state: dict) -> None:
 
 def load_checkpoint(path: Path, template: dict) -> dict:
     """The state saved by `save_checkpoint`, its arrays laid out as `template`'s (the fresh
-    state of the same tuning file, `initial_state`); DamagedCheckpointError saying why it
+    state of the same tuning file, `initial_state`); DamagedFileError saying why it
     cannot be trusted; ValueError if it is sound but belongs to another tuning file (its hash)
     or other code."""
     arrays, doc = load_checked_npz(path, STATE_KEY)
@@ -94,13 +93,13 @@ def load_checkpoint(path: Path, template: dict) -> dict:
     for key in ("theta", "best_theta"):
         names = sorted(template[key])
         if sorted(k.partition(".")[2] for k in arrays if k.startswith(key + ".")) != names:
-            raise DamagedCheckpointError(f"its {key} holds other gains than {names}")
+            raise DamagedFileError(f"its {key} holds other gains than {names}")
         state[key] = {n: jnp.asarray(arrays[f"{key}.{n}"]) for n in template[key]}
     opt = []
     for i, leaf in enumerate(leaves):
         a = arrays.get(f"opt.{i}")
         if a is None or a.shape != np.shape(leaf) or a.dtype != np.asarray(leaf).dtype:
-            raise DamagedCheckpointError("its optimizer state does not fit this tuning file")
+            raise DamagedFileError("its optimizer state does not fit this tuning file")
         opt.append(jnp.asarray(a))
     state["opt"] = jax.tree_util.tree_unflatten(treedef, opt)
     return state
@@ -161,7 +160,7 @@ def run_tuning(
     if ckpt and ckpt.exists():
         try:
             saved = load_checkpoint(ckpt, state)
-        except DamagedCheckpointError as err:
+        except DamagedFileError as err:
             set_aside(ckpt, str(err), then="tuning starts again from step 0", log=log)
     if saved is not None:
         state = saved
