@@ -1,6 +1,7 @@
 # rcm_jax: the two commands. Each creates .venv when missing and installs what it needs.
-#   make demo   installs the package and runs the main job on the CPU (writes results/)
-#   make test   installs the package with its test extras and runs the test suite
+#   make demo   installs the package (with its video extra) and runs the main job on the CPU
+#               (writes results/)
+#   make test   installs the package with its test extras, checks lint and formatting, runs pytest
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -13,7 +14,7 @@ $(BIN)/python:
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
 $(VENV)/.installed: pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e .
+	$(BIN)/python -m pip install --quiet -e ".[video]"
 	@touch $@
 
 $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
@@ -26,15 +27,18 @@ demo: $(VENV)/.installed
 # pytest exits 5 when it collects no tests; make treats any non-zero exit as failure.
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q
 
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-# Regenerate mjcf/lwr4plus.xml from the fitted physically consistent parameters.
+# Regenerate mjcf/lwr4plus.xml from the fitted physically consistent parameters, and its copy
+# in the package data (what the loaders read; tests/test_mjcf.py checks the two are identical).
 mjcf: $(VENV)/.installed
-	JAX_PLATFORMS=cpu $(BIN)/rcm-jax mjcf
+	JAX_PLATFORMS=cpu $(BIN)/rcm-jax mjcf --out mjcf/lwr4plus.xml
+	cp mjcf/lwr4plus.xml rcm_jax/data/lwr4plus.xml
 
 clean-venv:
 	rm -rf $(VENV)

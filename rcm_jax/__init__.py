@@ -108,7 +108,7 @@ from rcm_jax.core.rcm import (
     thesis_gains,
 )
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 # Public names loaded on first use: name -> the module that defines it.
 _LAZY = {

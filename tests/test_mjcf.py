@@ -1,9 +1,11 @@
 """The MJCF model: regenerated from the fitted consistent parameters it equals the committed file,
+the package's copy (what the loaders read) is byte for byte the checkout's `mjcf/lwr4plus.xml`,
 and MuJoCo C's dynamics on it equal rcm_jax's with the thesis's (inconsistent) table."""
 
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +19,9 @@ from rcm_jax.apps.cli import main
 from rcm_jax.core import identification
 from rcm_jax.core.identification import physically_consistent
 from rcm_jax.loop import mjcf
-from rcm_jax.loop.mjcf import load_model, mjcf_xml, model_path
+from rcm_jax.loop.mjcf import DEFAULT_PATH, load_model, mjcf_xml, model_text
+
+REPO = Path(__file__).resolve().parents[1]
 
 N_STATES = 16
 
@@ -33,9 +37,18 @@ def consistent():
 
 @pytest.fixture(scope="module")
 def committed_path():
-    path = model_path()
-    assert path is not None, "mjcf/lwr4plus.xml is missing from the checkout"
+    path = REPO / DEFAULT_PATH
+    assert path.is_file(), "mjcf/lwr4plus.xml is missing from the checkout"
     return path
+
+
+def test_packaged_model_is_the_checkouts_mjcf(committed_path):
+    """The loaders read the package data (it travels in the wheel); `mjcf/` is the copy people
+    read. `make mjcf` writes both; an edit of one alone fails here."""
+    packaged = REPO / "rcm_jax" / "data" / "lwr4plus.xml"
+    assert packaged.read_bytes() == committed_path.read_bytes()
+    assert model_text() == committed_path.read_text(encoding="utf-8")
+    assert load_model().nbody == 9
 
 
 def _numbers(text):
@@ -85,14 +98,16 @@ def test_mjcf_command_writes_the_committed_model(fit_once, committed_path, tmp_p
     assert capsys.readouterr().out.startswith(f"wrote {out}: ")
 
 
-def test_load_model_without_the_committed_file_regenerates_it(fit_once, monkeypatch):
-    committed = load_model()
-    monkeypatch.setattr(mjcf, "model_path", lambda: None)
-    regenerated = load_model()
-    assert regenerated.nbody == committed.nbody == 9
-    np.testing.assert_allclose(regenerated.body_mass, committed.body_mass, rtol=1e-12)
-    np.testing.assert_allclose(regenerated.body_inertia, committed.body_inertia, rtol=1e-9)
-    np.testing.assert_array_equal(regenerated.jnt_range, committed.jnt_range)
+def test_load_model_reads_a_given_file_and_names_a_missing_package_file(tmp_path, monkeypatch):
+    text = model_text().replace('name="kuka_lwr4plus_rcm"', 'name="other"')
+    (tmp_path / "other.xml").write_text(text)
+    assert load_model(tmp_path / "other.xml").nbody == load_model().nbody
+    np.testing.assert_array_equal(
+        mjcf.read_inertials(tmp_path / "other.xml")["mass"], mjcf.read_inertials()["mass"]
+    )
+    monkeypatch.setattr(mjcf, "PACKAGED_NAME", "absent.xml")
+    with pytest.raises(FileNotFoundError, match=r"rcm_jax\.data/absent\.xml is missing"):
+        load_model()
 
 
 def test_mj_inverse_equals_rnea_of_table(params, rng):
@@ -206,3 +221,20 @@ def test_motor_ctrl_acts_as_joint_torque(params, rng):
     np.testing.assert_allclose(data.qfrc_actuator, tau, atol=1e-15)
     qdd = rcm_jax.forward_dynamics(params, q[0], qd[0], tau)
     np.testing.assert_allclose(data.qacc, qdd, rtol=0, atol=1e-8 * np.abs(qdd).max())
+
+
+def test_rotation_to_quaternion_is_exact_for_half_turns_and_small_angles():
+    """MuJoCo's own quaternion-to-matrix is the oracle; the base of an arm turned by a half-turn
+    and tilted (w = 0) was once written with a wrong sign."""
+    from scipy.spatial.transform import Rotation
+
+    rots = [Rotation.random(random_state=i).as_matrix() for i in range(200)]
+    for axis in (*np.eye(3), np.ones(3) / np.sqrt(3)):
+        rots += [Rotation.from_rotvec(axis * a).as_matrix() for a in (np.pi, 1e-9, 0.0, -2.5)]
+    rots.append(Rotation.from_rotvec([0.1, 0, 0]).as_matrix() @ np.diag([-1.0, -1.0, 1.0]))
+    for R in rots:
+        quat = mjcf._rot_to_quat(R)
+        back = np.zeros(9)
+        mujoco.mju_quat2Mat(back, quat)
+        assert quat[0] >= 0
+        np.testing.assert_allclose(back.reshape(3, 3), R, rtol=0, atol=1e-15)

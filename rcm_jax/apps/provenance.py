@@ -39,11 +39,11 @@ def _files(subtree: str) -> list[Path]:
 @functools.cache
 def code_digest(*subtrees: str) -> str:
     """sha256 (16 hex digits) of the numeric layers' source (`NUMERIC_SUBTREES`), the packaged
-    data, the MJCF, and the extra package folders or files `subtrees` (relative to rcm_jax/,
-    e.g. "apps/sweep"). Content only: each file enters by its path inside the package and its
-    bytes, so a checkout's location does not matter. Read once per process (the first call for
-    these subtrees): the code a process runs is the code it imported, so a file edited while a
-    sweep runs does not change the hash that the sweep's chunks carry."""
+    data (the parameter table and the MJCF), and the extra package folders or files `subtrees`
+    (relative to rcm_jax/, e.g. "apps/sweep"). Content only: each file enters by its path inside
+    the package and its bytes, so a checkout's location does not matter. Read once per process
+    (the first call for these subtrees): the code a process runs is the code it imported, so a
+    file edited while a sweep runs does not change the hash that the sweep's chunks carry."""
     return _code_digest(tuple(sorted(set(subtrees))))
 
 
@@ -51,11 +51,8 @@ def code_digest(*subtrees: str) -> str:
 def _code_digest(subtrees: tuple[str, ...]) -> str:
     h = hashlib.sha256()
     files = [f for s in (*NUMERIC_SUBTREES, *subtrees) for f in _files(s)]
-    mjcf = _PKG.parent / "mjcf" / "lwr4plus.xml"
-    if mjcf.exists():
-        files.append(mjcf)
     for f in files:
-        name = f.relative_to(_PKG).as_posix() if f.is_relative_to(_PKG) else f.name
+        name = f.relative_to(_PKG).as_posix()
         h.update(name.encode() + b"\0")
         h.update(f.read_bytes())
     return h.hexdigest()[:16]

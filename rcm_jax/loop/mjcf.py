@@ -6,8 +6,10 @@ coordinates is at `-R_F^T p_F` along `R_F^T e_z`, with `F = Tz(d_i) Tx(a_i) Rx(a
 part of the DH transform. Inertias come from `physically_consistent(params)`, since MuJoCo rejects
 the table's. Visual geoms carry no mass (each body has an explicit `<inertial>`) and never collide.
 
-`mjcf/lwr4plus.xml` is `consistent_mjcf_xml()`, written by `rcm-jax mjcf` (see README); this
-module only reads files (the committed model). The constraint-free variant
+The model ships as package data, `rcm_jax/data/lwr4plus.xml`, read through `importlib.resources`
+(`model_text`); `mjcf/lwr4plus.xml` of a checkout is the same file, kept for people to read
+(a test checks the two are identical). Both are `consistent_mjcf_xml()`, written by
+`make mjcf` (see README); this module only reads. The constraint-free variant
 needed for gradients through MJX is `load_model(constraint_free=True)`: joint limits off and the
 constraint solver disabled, everything else identical.
 """
@@ -20,7 +22,8 @@ import numpy as np
 
 from rcm_jax.core.params import ArmParams, require_consistent
 
-DEFAULT_PATH = Path("mjcf") / "lwr4plus.xml"
+DEFAULT_PATH = Path("mjcf") / "lwr4plus.xml"  # the human-visible copy in a source checkout
+PACKAGED_NAME = "lwr4plus.xml"  # the package data file (rcm_jax/data/), what the loaders read
 SITES = ("p6", "flange", "tool_tip")
 
 
@@ -31,16 +34,27 @@ def _f(x) -> str:
 
 
 def _rot_to_quat(R) -> np.ndarray:
-    """(3, 3) rotation -> (4,) unit quaternion (w, x, y, z), w >= 0."""
+    """(3, 3) rotation -> (4,) unit quaternion (w, x, y, z), w >= 0.
+
+    Shepperd's method: the largest of |w|, |x|, |y|, |z| from the diagonal, the other three from
+    off-diagonal sums and differences divided by it. Accurate to rounding for every rotation,
+    half-turns (w = 0) and small angles included."""
     R = np.asarray(R, dtype=np.float64)
-    w = np.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = np.sqrt(max(0.0, 1.0 + R[0, 0] - R[1, 1] - R[2, 2])) / 2
-    y = np.sqrt(max(0.0, 1.0 - R[0, 0] + R[1, 1] - R[2, 2])) / 2
-    z = np.sqrt(max(0.0, 1.0 - R[0, 0] - R[1, 1] + R[2, 2])) / 2
-    x = np.copysign(x, R[2, 1] - R[1, 2])
-    y = np.copysign(y, R[0, 2] - R[2, 0])
-    z = np.copysign(z, R[1, 0] - R[0, 1])
-    qt = np.array([w, x, y, z])
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    k = int(np.argmax([tr, R[0, 0], R[1, 1], R[2, 2]]))
+    if k == 0:
+        w = np.sqrt(1.0 + tr) / 2
+        qt = np.array([w, R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / np.array(
+            [1.0, 4 * w, 4 * w, 4 * w]
+        )
+    else:
+        i = k - 1
+        j, m = (i + 1) % 3, (i + 2) % 3
+        s = np.sqrt(max(0.0, 1.0 + R[i, i] - R[j, j] - R[m, m])) / 2  # the largest of x, y, z
+        v = np.zeros(3)
+        v[i], v[j], v[m] = s, (R[j, i] + R[i, j]) / (4 * s), (R[m, i] + R[i, m]) / (4 * s)
+        qt = np.array([(R[m, j] - R[j, m]) / (4 * s), *v])
+    qt = qt if qt[0] >= 0 else -qt
     return qt / np.linalg.norm(qt)
 
 
@@ -159,47 +173,67 @@ def consistent_mjcf_xml(params: ArmParams | None = None, **kwargs):
         return mjcf_xml(consistent, **kwargs), report
 
 
-def model_path() -> Path | None:
-    """The committed MJCF `mjcf/lwr4plus.xml` of a source checkout, or None if not present."""
-    here = Path(__file__).resolve().parents[2] / DEFAULT_PATH
-    return here if here.exists() else None
+def model_text() -> str:
+    """The packaged MJCF `rcm_jax/data/lwr4plus.xml` (read through `importlib.resources`, so it
+    works from a wheel as from a checkout; the checkout's `mjcf/lwr4plus.xml` is the same file)."""
+    from importlib import resources
+
+    try:
+        return resources.files("rcm_jax.data").joinpath(PACKAGED_NAME).read_text(encoding="utf-8")
+    except FileNotFoundError as e:  # a broken install: the wheel always carries it
+        raise FileNotFoundError(
+            f"rcm_jax.data/{PACKAGED_NAME} is missing from the installed package; reinstall "
+            "rcm_jax, or write it with `rcm-jax mjcf --out` (see README)"
+        ) from e
+
+
+def _read(path: str | Path | None) -> str:
+    """The MJCF text of `path`, or the packaged model's when `path` is None."""
+    return model_text() if path is None else Path(path).read_text(encoding="utf-8")
 
 
 def load_model(path: str | Path | None = None, constraint_free: bool = False):
-    """Load the MJCF into a `mujoco.MjModel`.
+    """Load the MJCF (default: the packaged model) into a `mujoco.MjModel`.
 
     constraint_free: switch joint limits off and disable the constraint solver, so that MJX's
         reverse-mode gradients never meet the solver's `while_loop` (DESIGN.md, MJX notes).
     """
     import mujoco
 
-    path = path or model_path()
-    if path is None:  # installed without the source tree: regenerate in memory (about 10 s)
-        model = mujoco.MjModel.from_xml_string(consistent_mjcf_xml()[0])
-    else:
-        model = mujoco.MjModel.from_xml_path(str(path))
+    model = mujoco.MjModel.from_xml_string(_read(path))
     if constraint_free:
-        model.jnt_limited[:] = 0
-        model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+        free_constraints(model)
     return model
 
 
-def read_inertials(path: str | Path | None = None) -> dict[str, np.ndarray]:
-    """The inertial parameters written into the MJCF, as exact decimals (float64).
+def free_constraints(model):
+    """Turn `model` (a `mujoco.MjModel`, changed in place and returned) constraint free: joint
+    limits off and the constraint solver disabled."""
+    import mujoco
 
-    Returns dict(mass (7,), com (7, 3), inertia (7, 3, 3)) of bodies link1..link7, in the DH frames.
+    model.jnt_limited[:] = 0
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+    return model
+
+
+def read_inertials(
+    path: str | Path | None = None, text: str | None = None
+) -> dict[str, np.ndarray]:
+    """The inertial parameters written into the MJCF (`text`, else `path`, else the packaged
+    model), as exact decimals (float64).
+
+    Returns dict(mass (7,) kg, com (7, 3) m, inertia (7, 3, 3) kg*m^2 about the COM) of bodies
+    link1..link7, in the DH frames.
     """
     import xml.etree.ElementTree as ET
 
-    path = path or model_path()
-    if path is None:
-        raise FileNotFoundError("mjcf/lwr4plus.xml not found; run `rcm-jax mjcf` to write it")
-    root = ET.parse(path).getroot()
+    source = "the MJCF text" if text is not None else (path or f"rcm_jax.data/{PACKAGED_NAME}")
+    root = ET.fromstring(text if text is not None else _read(path))
     mass, com, inertia = [], [], []
     for i in range(7):
         body = root.find(f".//body[@name='link{i + 1}']")
         if body is None:
-            raise ValueError(f"{path}: body link{i + 1} missing")
+            raise ValueError(f"{source}: body link{i + 1} missing")
         el = body.find("inertial")
         mass.append(float(el.get("mass")))
         com.append([float(v) for v in el.get("pos").split()])

@@ -2,9 +2,10 @@
 MuJoCo MJX on the MJCF (`mjx`), both semi-implicit Euler substeps with the unmodelled friction
 integrated linearly-implicitly.
 
-The controller and observer use the nominal (table) parameters; the simulated arm uses the MJCF's
-physically consistent parameters (same joint-space dynamics) scaled by the scenario's mismatch,
-plus unmodelled joint damping and Coulomb friction.
+The controller and observer use the nominal parameters (default: the thesis table); the simulated
+arm is the same arm with physically consistent inertias of the same joint-space dynamics (for the
+table, the packaged MJCF's; see `rcm_jax.loop.sim.simulated_arm`) scaled by the scenario's
+mismatch, plus unmodelled joint damping and Coulomb friction.
 """
 
 from __future__ import annotations
@@ -98,7 +99,8 @@ def physics_model(
 
 @functools.lru_cache(maxsize=1)
 def link_body_ids() -> tuple[int, ...]:
-    """MuJoCo body ids of link1..link7 in the committed MJCF (static ints)."""
+    """MuJoCo body ids of link1..link7 in the packaged MJCF (static ints; every MJCF that
+    `mjcf_xml` writes has the same bodies in the same order)."""
     import mujoco
 
     from rcm_jax.loop.mjcf import load_model

@@ -22,14 +22,14 @@ from rcm_jax.loop import metrics, sim
 from rcm_jax.loop.scenario import Scenario, scenario_from_config
 
 
-def chunk_program(nominal, consistent, mjx_base, batch, trace_idx, traces, q_min, q_max):
+def chunk_program(nominal, true, mjx_base, batch, trace_idx, traces, q_min, q_max):
     """(Metrics of each member, {trace: (B, T, ...) kept samples}) of a batch of scenarios.
 
-    nominal: the controller's ArmParams; consistent, mjx_base: see `sim.SimInputs`; batch: a
+    nominal: the controller's ArmParams; true, mjx_base: see `sim.SimInputs`; batch: a
     Scenario with a leading batch axis B; trace_idx: (T,) int, logged samples kept as traces;
     traces: names of Trajectory fields (static); q_min, q_max: (7,) rad joint limits."""
     traj = jax.vmap(sim.run, in_axes=(None, 0, None))(
-        sim.SimInputs(nominal, consistent, mjx_base), batch, True
+        sim.SimInputs(nominal, true, mjx_base), batch, True
     )
     m = metrics.batch_metrics(traj, batch, q_min, q_max)
     kept = {name: getattr(traj, name)[:, trace_idx] for name in traces}
@@ -85,8 +85,8 @@ class ChunkInputs(NamedTuple):
     """What every chunk of one sweep shares."""
 
     nominal: ArmParams  # the controller's model
-    consistent: dict  # the MJCF's consistent inertials (`sim.consistent_inertials`)
-    mjx_base: Any  # the MJX model, or None for the model backend
+    true: ArmParams  # the simulated arm before the mismatch (`sim.SimInputs`)
+    mjx_base: Any  # its MJX model, or None for the model backend
     trace_idx: np.ndarray  # (T,) int, logged samples kept as traces
     traces: tuple[str, ...]  # Trajectory fields kept
     batch: int  # members per compiled call: the chunk size rounded up to the devices
@@ -96,11 +96,11 @@ class ChunkInputs(NamedTuple):
 def chunk_inputs(sweep: Sweep, size: int, n_devices: int) -> ChunkInputs:
     """The shared inputs of chunks of `size` members over `n_devices` devices."""
     nominal = lwr4plus()
-    mjx_base = sim.base_mjx_model() if sweep.base["sim"]["backend"] == "mjx" else None
+    arm = sim.simulated_arm(nominal, sweep.base["sim"]["backend"], caller="sweep")
     return ChunkInputs(
         nominal=nominal,
-        consistent=sim.consistent_inertials(str(nominal.mass.dtype)),
-        mjx_base=mjx_base,
+        true=arm.true,
+        mjx_base=arm.mjx_base,
         trace_idx=trace_indices(sweep),
         traces=sweep.traces,
         batch=int(math.ceil(size / n_devices) * n_devices),
@@ -118,7 +118,7 @@ def run_chunk(inputs: ChunkInputs, members: list[Scenario]):
     nominal = inputs.nominal
     m, kept = chunk_jit(
         nominal,
-        inputs.consistent,
+        inputs.true,
         inputs.mjx_base,
         batch,
         inputs.trace_idx,
