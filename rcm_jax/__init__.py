@@ -13,7 +13,9 @@ The core's names are imported here; the closed loop's load on first use (a modul
 `__getattr__`), so `import rcm_jax` stays light and reads no file. Importing rcm_jax changes
 nothing in the process (no environment variable, no matplotlib backend, no x64). What the CLI
 sets up is one call each: `configure_xla_cpu()` (XLA's CPU flags; before the first JAX
-computation), `use_headless_matplotlib()` and the `matmul_precision()` context.
+computation), `use_headless_matplotlib()` and the `matmul_precision()` context (full float32
+matrix products; on a GPU XLA's default is TF32), which `use_full_precision()` sets for the whole
+process in one call.
 
 The modules of the flat package that preceded the layers keep their old paths
 (`from rcm_jax import sim`, `from rcm_jax.metrics import batch_metrics`): each such path
@@ -32,6 +34,7 @@ from rcm_jax.apps.runtime import (
     XLA_CPU_FLAGS,
     configure_xla_cpu,
     matmul_precision,
+    use_full_precision,
     use_headless_matplotlib,
 )
 from rcm_jax.core.dynamics import (
@@ -118,10 +121,11 @@ _LAZY = {
     ),
     **dict.fromkeys(("Scenario", "load_scenario", "make_scenario"), "rcm_jax.loop.scenario"),
     **dict.fromkeys(
-        ("Trajectory", "rollout", "simulate", "simulate_batch", "stack", "tile"),
+        ("Models", "Trajectory", "rollout", "simulate", "simulate_batch", "stack", "tile"),
         "rcm_jax.loop.sim",
     ),
     **dict.fromkeys(("Metrics", "batch_metrics", "trajectory_metrics"), "rcm_jax.loop.metrics"),
+    "LossWeights": "rcm_jax.apps.tuning.loss",  # the tuning loss's weights (a static pytree)
 }
 
 # The flat package's modules (before the layers) -> their modules now.
@@ -218,6 +222,7 @@ __all__ = [
     "tile",
     "tool_jacobians",
     "trajectory_metrics",
+    "use_full_precision",
     "use_headless_matplotlib",
     "world_to_base",
     "ArmParams",
@@ -226,8 +231,10 @@ __all__ = [
     "KinematicLog",
     "Kinematics",
     "LambdaSchedule",
+    "LossWeights",
     "MassMatrixPass",
     "Metrics",
+    "Models",
     "ObserverState",
     "RCMGains",
     "RCMInfo",

@@ -3,15 +3,38 @@ switches x64 at import time."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import jax
 import numpy as np
 import pytest
 
 import rcm_jax
 
+# MuJoCo C appends its warnings to MUJOCO_LOG.TXT in the working directory unless a handler is
+# set; no test may leave one behind (the session fails if one appears or grows).
+_MUJOCO_LOGS = {
+    Path.cwd() / "MUJOCO_LOG.TXT",
+    Path(__file__).resolve().parents[1] / "MUJOCO_LOG.TXT",
+}
+
+
+def _log_sizes() -> dict[Path, int]:
+    return {p: p.stat().st_size if p.exists() else -1 for p in _MUJOCO_LOGS}
+
+
+_LOGS_AT_START = _log_sizes()
+
 # Before any test computes (importing JAX or rcm_jax starts nothing): XLA reads its flags once,
 # and without them the MJX rollouts run ~680x slower on this CPU. The CLI makes the same call.
 rcm_jax.configure_xla_cpu()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    grown = [str(p) for p, size in _log_sizes().items() if size > _LOGS_AT_START[p]]
+    if grown:
+        print(f"\nFAILED: the test session wrote MuJoCo's warning log {', '.join(grown)}")
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
 def pytest_configure(config):

@@ -265,3 +265,27 @@ def test_throughput_rows_are_positive_and_finite():
         assert np.isfinite(r["run_s"]) and r["run_s"] > 0, r
         assert np.isfinite(rate) and rate > 0, r
     assert rows[-1]["threads"] == 2 and rows[-1]["steps"] == 10
+
+
+def test_mujoco_warnings_become_python_warnings_and_write_no_log(tmp_path, monkeypatch):
+    """An unstable MuJoCo C simulation inside the reference loop's warning context: MuJoCo's
+    message arrives as a RuntimeWarning and no MUJOCO_LOG.TXT appears in the working directory
+    (MuJoCo's default handler appends one there; the committed repo once held such a file)."""
+    import mujoco
+
+    from rcm_jax.apps.bench.reference.loop import mujoco_warnings_as_python
+
+    monkeypatch.chdir(tmp_path)
+    m = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><body><joint type="hinge"/><geom size=".1" mass="1"/></body>'
+        "</worldbody></mujoco>"
+    )
+    d = mujoco.MjData(m)
+    before = mujoco.get_mju_user_warning()
+    expected = pytest.warns(RuntimeWarning, match="MuJoCo: Nan, Inf or huge value in QACC")
+    with expected, mujoco_warnings_as_python() as seen:
+        d.qfrc_applied[:] = 1e300
+        mujoco.mj_step(m, d)
+    assert len(seen) == 1
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert mujoco.get_mju_user_warning() is before

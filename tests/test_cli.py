@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
+import rcm_jax
 from rcm_jax.apps import cli, runtime
 
 
@@ -26,6 +27,21 @@ def test_matmul_precision_marks_dots_highest(monkeypatch):
     with runtime.matmul_precision():
         assert "HIGHEST" in _lowered_dot()
     assert "HIGHEST" not in _lowered_dot()  # scoped: restored after the command
+
+
+def test_use_full_precision_sets_the_process_default(monkeypatch):
+    monkeypatch.delenv("JAX_DEFAULT_MATMUL_PRECISION", raising=False)
+    before = jax.config.jax_default_matmul_precision
+    try:
+        assert "HIGHEST" not in _lowered_dot()
+        assert rcm_jax.use_full_precision() is True
+        assert "HIGHEST" in _lowered_dot()
+        monkeypatch.setenv("JAX_DEFAULT_MATMUL_PRECISION", "default")
+        jax.config.update("jax_default_matmul_precision", before)
+        assert rcm_jax.use_full_precision() is False  # the variable wins
+        assert "HIGHEST" not in _lowered_dot()
+    finally:
+        jax.config.update("jax_default_matmul_precision", before)
 
 
 def test_the_cli_name_is_the_runtime_function():

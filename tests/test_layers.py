@@ -348,7 +348,7 @@ Scenario make_scenario load_scenario simulate simulate_batch rollout tile stack
 Trajectory batch_metrics trajectory_metrics Metrics ObserverState observer_init observer_update
 force_from_residual ForceProfile TrocarContact force_at contact_force no_force constant square
 sine ramp breathing_heartbeat no_contact Q_CONV configure_xla_cpu use_headless_matplotlib
-matmul_precision""")
+matmul_precision use_full_precision""")
 
 # where each name of the closed-loop API is defined
 HOMES = {
@@ -358,7 +358,9 @@ HOMES = {
     "rcm_jax.loop.scenario": "Scenario make_scenario load_scenario",
     "rcm_jax.loop.sim": "simulate simulate_batch rollout tile stack Trajectory",
     "rcm_jax.loop.metrics": "Metrics batch_metrics trajectory_metrics",
-    "rcm_jax.apps.runtime": "configure_xla_cpu use_headless_matplotlib matmul_precision",
+    "rcm_jax.apps.runtime": (
+        "configure_xla_cpu use_headless_matplotlib matmul_precision use_full_precision"
+    ),
 }
 
 

@@ -5,7 +5,8 @@
   backend starts: call it before any JAX computation.
 - `use_headless_matplotlib()`: matplotlib's file-only backend (Agg), for figures written by a
   command on a machine without a display.
-- `matmul_precision()`: the context of full-float32 matrix products that every command runs in.
+- `matmul_precision()`: the context of full-float32 matrix products that every command runs in;
+  `use_full_precision()` the same for the rest of the process, in one call.
 
 The CLI (`rcm_jax.apps.cli.main`) calls the first two before any computation and runs each
 command inside the third; library users call whichever they want themselves.
@@ -114,6 +115,20 @@ def matmul_precision():
     if os.environ.get("JAX_DEFAULT_MATMUL_PRECISION"):
         return contextlib.nullcontext()
     return jax.default_matmul_precision("highest")
+
+
+def use_full_precision() -> bool:
+    """Run float32 matrix products at full float32 precision for the rest of the process: the
+    one-call form of `matmul_precision()` (`jax.config.update("jax_default_matmul_precision",
+    "highest")`), for scripts and notebooks that use rcm_jax's functions on a GPU. Returns
+    whether it changed the setting: False when JAX_DEFAULT_MATMUL_PRECISION is set (it wins).
+    Traces already compiled keep the precision they were compiled with."""
+    import jax
+
+    if os.environ.get("JAX_DEFAULT_MATMUL_PRECISION"):
+        return False
+    jax.config.update("jax_default_matmul_precision", "highest")
+    return True
 
 
 class RunInterruptedError(Exception):

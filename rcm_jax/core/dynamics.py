@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from rcm_jax.core.kinematics import Kinematics, kinematics, kinematics_of, point_jacobian
 from rcm_jax.core.params import ArmParams, check_shape
@@ -23,10 +24,10 @@ from rcm_jax.core.params import ArmParams, check_shape
 
 def rnea(
     params: ArmParams,
-    q,
-    qd,
-    qdd,
-    gravity=None,
+    q: ArrayLike,
+    qd: ArrayLike,
+    qdd: ArrayLike,
+    gravity: ArrayLike | None = None,
     friction: bool = True,
     kin: Kinematics | None = None,
 ) -> jax.Array:
@@ -81,20 +82,30 @@ def rnea(
         return tau
 
 
-def gravity_torque(params: ArmParams, q, gravity=None) -> jax.Array:
-    """g(q) = NE_g(q, 0, 0): (7,) N*m (table 2.4)."""
+def gravity_torque(params: ArmParams, q: ArrayLike, gravity: ArrayLike | None = None) -> jax.Array:
+    """g(q) = NE_g(q, 0, 0) (table 2.4).
+
+    q: (7,) rad; gravity: (3,) m/s^2, base frame (None: `params.gravity_base`).
+    Returns (7,) N*m.
+    """
     zero = jnp.zeros_like(jnp.asarray(q))
     return rnea(params, q, zero, zero, gravity)
 
 
-def coriolis_torque(params: ArmParams, q, qd) -> jax.Array:
-    """c(q, qd) = NE_0(q, qd, 0): (7,) N*m, Coriolis and centrifugal torques (no friction)."""
+def coriolis_torque(params: ArmParams, q: ArrayLike, qd: ArrayLike) -> jax.Array:
+    """c(q, qd) = NE_0(q, qd, 0): Coriolis and centrifugal torques (no friction, no gravity).
+
+    q: (7,) rad; qd: (7,) rad/s. Returns (7,) N*m.
+    """
     q = jnp.asarray(q)
     return rnea(params, q, qd, jnp.zeros_like(q), jnp.zeros(3, q.dtype), friction=False)
 
 
-def mass_matrix_ne(params: ArmParams, q) -> jax.Array:
-    """B(q) from Newton-Euler columns NE_0(q, 0, e_i) (table 2.4): (7, 7) kg*m^2."""
+def mass_matrix_ne(params: ArmParams, q: ArrayLike) -> jax.Array:
+    """B(q) from Newton-Euler columns NE_0(q, 0, e_i) (table 2.4).
+
+    q: (7,) rad. Returns (7, 7) kg*m^2.
+    """
     q = check_shape("q", q, (7,))
     zero = jnp.zeros_like(q)
     g0 = jnp.zeros(3, q.dtype)
@@ -113,12 +124,14 @@ def _spatial_inertia(mass, c, inertia_com) -> jax.Array:
     return jnp.concatenate([top, bottom], axis=0)
 
 
-def crba(params: ArmParams, q, kin: Kinematics | None = None) -> jax.Array:
-    """B(q) by the composite-rigid-body algorithm: (7, 7) kg*m^2, symmetric positive definite.
+def crba(params: ArmParams, q: ArrayLike, kin: Kinematics | None = None) -> jax.Array:
+    """B(q) by the composite-rigid-body algorithm, symmetric positive definite.
 
     Spatial quantities in the base frame: joint motion axes `s_j = [z_{j-1}; o_{j-1} x z_{j-1}]`,
     composite inertias of links j..7 `I^c_j`, and `B_ij = s_i^T I^c_{max(i,j)} s_j`.
-    `kin`: the kinematics pass at q (of these params), if the caller has it.
+
+    q: (7,) rad. kin: the kinematics pass at q (of these params), if the caller has it.
+    Returns (7, 7) kg*m^2.
     """
     q = check_shape("q", q, (7,))
     with jax.named_scope("crba"):
@@ -137,17 +150,25 @@ mass_matrix = crba
 
 
 class MassMatrixPass(NamedTuple):
-    """B(q) and its time derivative along qd, with the kinematics pass they came from."""
+    """B(q) and its time derivative along qd, with the kinematics pass they came from.
 
-    kin: Kinematics  # the kinematics pass at q
-    B: jax.Array  # (7, 7) kg*m^2, B(q)
-    Bdot: jax.Array  # (7, 7) kg*m^2/s, dB/dt = sum_k dB/dq_k qd_k
+    kin: the `Kinematics` pass at q (base frame). B: (7, 7) kg*m^2, B(q).
+    Bdot: (7, 7) kg*m^2/s, dB/dt = sum_k dB/dq_k qd_k.
+    """
+
+    kin: Kinematics
+    B: jax.Array
+    Bdot: jax.Array
 
 
-def mass_matrix_and_derivative(params: ArmParams, q, qd) -> MassMatrixPass:
+def mass_matrix_and_derivative(params: ArmParams, q: ArrayLike, qd: ArrayLike) -> MassMatrixPass:
     """B(q), Bdot(q, qd) and the kinematics pass at q in one forward-mode pass (`jax.jvp` of
     kinematics + CRBA along qd): the primal half of the jvp is the one kinematics pass and B,
-    the tangent half Bdot, so a caller needing all three computes the chain once."""
+    the tangent half Bdot, so a caller needing all three computes the chain once.
+
+    q: (7,) rad; qd: (7,) rad/s. Returns `MassMatrixPass` (B (7, 7) kg*m^2, Bdot (7, 7)
+    kg*m^2/s, the kinematics pass).
+    """
     q = check_shape("q", q, (7,))
     qd = check_shape("qd", qd, (7,))
 
@@ -159,16 +180,21 @@ def mass_matrix_and_derivative(params: ArmParams, q, qd) -> MassMatrixPass:
     return MassMatrixPass(kin, B, Bdot)
 
 
-def mass_matrix_dot_qd(params: ArmParams, q, qd) -> jax.Array:
-    """Bdot(q, qd) qd: (7,) N*m, by forward-mode differentiation `jax.jvp` of B along qd."""
+def mass_matrix_dot_qd(params: ArmParams, q: ArrayLike, qd: ArrayLike) -> jax.Array:
+    """Bdot(q, qd) qd, by forward-mode differentiation `jax.jvp` of B along qd.
+
+    q: (7,) rad; qd: (7,) rad/s. Returns (7,) N*m.
+    """
     return mass_matrix_and_derivative(params, q, qd).Bdot @ qd
 
 
-def coriolis_matrix(params: ArmParams, q, qd) -> jax.Array:
-    """C(q, qd): (7, 7) from Christoffel symbols of B by autodiff.
+def coriolis_matrix(params: ArmParams, q: ArrayLike, qd: ArrayLike) -> jax.Array:
+    """C(q, qd) from Christoffel symbols of B by autodiff.
 
     `C_ij = sum_k c_ijk qd_k`, `c_ijk = (dB_ij/dq_k + dB_ik/dq_j - dB_jk/dq_i) / 2`; satisfies
     `C qd = c(q, qd)` and `Bdot - 2C` skew-symmetric.
+
+    q: (7,) rad; qd: (7,) rad/s. Returns (7, 7) kg*m^2/s (C qd in N*m).
     """
     q = check_shape("q", q, (7,))
     qd = check_shape("qd", qd, (7,))
@@ -180,11 +206,13 @@ def coriolis_matrix(params: ArmParams, q, qd) -> jax.Array:
     )
 
 
-def beta(params: ArmParams, q, qd) -> jax.Array:
-    """beta(q, qd) = g - C^T qd = n - Bdot qd (eq. 4.2, 4.10): (7,) N*m, friction included in n.
+def beta(params: ArmParams, q: ArrayLike, qd: ArrayLike) -> jax.Array:
+    """beta(q, qd) = g - C^T qd = n - Bdot qd (eq. 4.2, 4.10), friction included in n.
 
     Computed as `rnea(q, qd, 0) - Bdot qd` with `Bdot qd` by `jax.jvp`, so no Coriolis matrix is
     formed.
+
+    q: (7,) rad; qd: (7,) rad/s. Returns (7,) N*m.
     """
     q = jnp.asarray(q)
     return rnea(params, q, qd, jnp.zeros_like(q)) - mass_matrix_dot_qd(params, q, qd)
@@ -192,14 +220,14 @@ def beta(params: ArmParams, q, qd) -> jax.Array:
 
 def forward_dynamics(
     params: ArmParams,
-    q,
-    qd,
-    tau,
-    f_ext=None,
+    q: ArrayLike,
+    qd: ArrayLike,
+    tau: ArrayLike,
+    f_ext: ArrayLike | None = None,
     link: int = 7,
-    point_local=None,
-    gravity=None,
-    implicit_damping=None,
+    point_local: ArrayLike | None = None,
+    gravity: ArrayLike | None = None,
+    implicit_damping: ArrayLike | None = None,
     kin: Kinematics | None = None,
 ) -> jax.Array:
     """Joint accelerations from eq. 2.23: `B qdd + c + g + F_v qd = tau + J_c^T f_ext`.
@@ -208,8 +236,10 @@ def forward_dynamics(
         q: (7,) rad; qd: (7,) rad/s; tau: (7,) N*m joint torques.
         f_ext: (3,) N external point force in the base frame (None for none), applied at
             `point_local` (3,) m of DH frame `link` (default: the frame origin).
-        implicit_damping: (7,) N*m*s/rad, `h D` of a linearly-implicit Euler step: solves
-            `(B + h D) qdd = rhs`, which keeps stiff joint friction stable (None: plain B).
+        gravity: (3,) m/s^2, base frame; None for `params.gravity_base`.
+        implicit_damping: (7,) kg*m^2 (N*m*s^2/rad), `h D` of a linearly-implicit Euler step
+            (step h s, joint damping D N*m*s/rad): solves `(B + h D) qdd = rhs`, which keeps
+            stiff joint friction stable (None: plain B).
         kin: the kinematics pass at q (of these params), if the caller has it; the bias
             torques, the contact Jacobian and B all read it.
     Returns:

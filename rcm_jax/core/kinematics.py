@@ -18,12 +18,16 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from rcm_jax.core.params import ArmParams, check_shape
 
 
-def dh_transform(a, alpha, d, theta) -> jax.Array:
-    """(4, 4) homogeneous transform `Rz(theta) Tz(d) Tx(a) Rx(alpha)` (eq. 2.1)."""
+def dh_transform(a: ArrayLike, alpha: ArrayLike, d: ArrayLike, theta: ArrayLike) -> jax.Array:
+    """Homogeneous transform `Rz(theta) Tz(d) Tx(a) Rx(alpha)` of one DH link (eq. 2.1).
+
+    a: () m; alpha: () rad; d: () m; theta: () rad. Returns (4, 4), translation in m.
+    """
     ct, st = jnp.cos(theta), jnp.sin(theta)
     ca, sa = jnp.cos(alpha), jnp.sin(alpha)
     zero, one = jnp.zeros_like(ct), jnp.ones_like(ct)
@@ -37,7 +41,7 @@ def dh_transform(a, alpha, d, theta) -> jax.Array:
     )
 
 
-def forward_kinematics(params: ArmParams, q, world: bool = False) -> jax.Array:
+def forward_kinematics(params: ArmParams, q: ArrayLike, world: bool = False) -> jax.Array:
     """All DH frames of the arm.
 
     Args:
@@ -61,22 +65,34 @@ def forward_kinematics(params: ArmParams, q, world: bool = False) -> jax.Array:
 
 
 class Kinematics(NamedTuple):
-    """One forward-kinematics pass of the arm at q, base frame (see `kinematics`)."""
+    """One forward-kinematics pass of the arm at q, base frame (see `kinematics`).
 
-    frames: jax.Array  # (8, 4, 4) T_base_i for i = 0..7 (index 0: the base frame itself)
-    axes: jax.Array  # (7, 3) joint axes z_{i-1}: joint i rotates about axes[i]
-    joint_origins: jax.Array  # (7, 3) m, o_{i-1}: a point on the axis of joint i
-    link_origins: jax.Array  # (7, 3) m, o_i: origin of DH frame i
-    coms: jax.Array  # (7, 3) m, centres of mass of the links
-    inertias: jax.Array  # (7, 3, 3) kg*m^2, link inertias about their COM, base axes
-    p6: jax.Array  # (3,) m, wrist point P6 (origin of frames 5, 6, 7)
-    p7: jax.Array  # (3,) m, tool tip P7
+    frames: (8, 4, 4) T_base_i for i = 0..7 (index 0: the base frame itself), translation m.
+    axes: (7, 3) unit joint axes z_{i-1}: joint i rotates about axes[i].
+    joint_origins: (7, 3) m, o_{i-1}: a point on the axis of joint i.
+    link_origins: (7, 3) m, o_i: origin of DH frame i.
+    coms: (7, 3) m, centres of mass of the links.
+    inertias: (7, 3, 3) kg*m^2, link inertias about their COM, base axes.
+    p6: (3,) m, wrist point P6 (origin of frames 5, 6, 7). p7: (3,) m, tool tip P7.
+    """
+
+    frames: jax.Array
+    axes: jax.Array
+    joint_origins: jax.Array
+    link_origins: jax.Array
+    coms: jax.Array
+    inertias: jax.Array
+    p6: jax.Array
+    p7: jax.Array
 
 
-def kinematics(params: ArmParams, q) -> Kinematics:
-    """The one kinematics pass of the arm at q (7,) rad: frames, joint axes and origins, link
-    COMs and inertias (of `params`) in the base frame, P6 and P7. Pass the result as `kin=` to
-    the kernels that read it (`rnea`, `crba`, `forward_dynamics`, `rcm_control`, ...)."""
+def kinematics(params: ArmParams, q: ArrayLike) -> Kinematics:
+    """The one kinematics pass of the arm: frames, joint axes and origins, link COMs and
+    inertias (of `params`) in the base frame, P6 and P7. Pass the result as `kin=` to the
+    kernels that read it (`rnea`, `crba`, `forward_dynamics`, `rcm_control`, ...).
+
+    q: (7,) rad. Returns `Kinematics` (shapes and units in its docstring).
+    """
     with jax.named_scope("kinematics"):
         frames = forward_kinematics(params, q)
         R = frames[1:, :3, :3]  # (7, 3, 3) rotation base <- frame i
@@ -94,50 +110,70 @@ def kinematics(params: ArmParams, q) -> Kinematics:
         )
 
 
-def kinematics_of(params: ArmParams, q, kin: Kinematics | None) -> Kinematics:
-    """`kin` if the caller has it, else `kinematics(params, q)` (the kernels' `kin=` argument)."""
+def kinematics_of(params: ArmParams, q: ArrayLike, kin: Kinematics | None) -> Kinematics:
+    """`kin` if the caller has it, else `kinematics(params, q)` (the kernels' `kin=` argument).
+
+    q: (7,) rad. Returns `Kinematics`, base frame.
+    """
     return kinematics(params, q) if kin is None else kin
 
 
-def world_to_base(params: ArmParams, p_world) -> jax.Array:
-    """A point (3,) m from the world frame to the base frame: `R^T (p_world - t)` (eq. 5.8)."""
+def world_to_base(params: ArmParams, p_world: ArrayLike) -> jax.Array:
+    """A point from the world frame to the base frame: `R^T (p_world - t)` (eq. 5.8).
+
+    p_world: (3,) m, world frame. Returns (3,) m, base frame.
+    """
     T = params.T_world_base
     return T[:3, :3].T @ (jnp.asarray(p_world) - T[:3, 3])
 
 
-def azimuth_world_to_base(params: ArmParams, psi_world) -> jax.Array:
-    """An azimuth () rad about the world z axis as the azimuth about the base z axis: the
-    horizontal direction (cos psi, sin psi, 0) rotated into the base frame (eq. 5.8)."""
+def azimuth_world_to_base(params: ArmParams, psi_world: ArrayLike) -> jax.Array:
+    """An azimuth about the world z axis as the azimuth about the base z axis: the horizontal
+    direction (cos psi, sin psi, 0) rotated into the base frame (eq. 5.8).
+
+    psi_world: () rad, world frame. Returns () rad, base frame.
+    """
     psi_world = jnp.asarray(psi_world)
     d = jnp.stack([jnp.cos(psi_world), jnp.sin(psi_world), jnp.zeros_like(psi_world)])
     d = params.T_world_base[:3, :3].T @ d
     return jnp.arctan2(d[1], d[0])
 
 
-def base_to_world(params: ArmParams, p_base) -> jax.Array:
-    """A point (3,) m from the base frame to the world frame (eq. 5.8)."""
+def base_to_world(params: ArmParams, p_base: ArrayLike) -> jax.Array:
+    """A point from the base frame to the world frame: `R p_base + t` (eq. 5.8).
+
+    p_base: (3,) m, base frame. Returns (3,) m, world frame.
+    """
     T = params.T_world_base
     return T[:3, :3] @ jnp.asarray(p_base) + T[:3, 3]
 
 
-def tool_points(params: ArmParams, frames: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(P6, P7): wrist point and tool tip, (3,) m each, in the frame of `frames`."""
+def tool_points(params: ArmParams, frames: ArrayLike) -> tuple[jax.Array, jax.Array]:
+    """(P6, P7): wrist point and tool tip, (3,) m each, in the frame of `frames`.
+
+    frames: (8, 4, 4) the DH frames (`forward_kinematics`), base or world, translation m.
+    """
     T7 = frames[7]
     p6 = T7[:3, 3]
     p7 = p6 + params.tool_offset * T7[:3, 2]
     return p6, p7
 
 
-def p6_p7(params: ArmParams, q, world: bool = False) -> tuple[jax.Array, jax.Array]:
-    """Wrist point P6 and tool tip P7 for joint positions q: (7,) rad -> ((3,) m, (3,) m)."""
+def p6_p7(params: ArmParams, q: ArrayLike, world: bool = False) -> tuple[jax.Array, jax.Array]:
+    """Wrist point P6 and tool tip P7.
+
+    q: (7,) rad. world: in the world frame instead of the base frame.
+    Returns (p6 (3,) m, p7 (3,) m).
+    """
     return tool_points(params, forward_kinematics(params, q, world))
 
 
-def point_jacobian(frames: jax.Array, link: int, point) -> jax.Array:
-    """(6, 7) geometric Jacobian [linear; angular] of a point fixed to `link` (1..7).
+def point_jacobian(frames: ArrayLike, link: int, point: ArrayLike) -> jax.Array:
+    """Geometric Jacobian [linear; angular] of a point fixed to `link` (1..7).
 
-    `point` (3,) m is the point's current position in the frame of `frames` (base or world); the
-    result is expressed in that frame. Columns of joints beyond `link` are zero.
+    frames: (8, 4, 4) the DH frames (base or world), translation m; point: (3,) m, the point's
+    current position in that frame. Returns (6, 7) in that frame: linear rows m/rad, angular
+    rows rad/rad; columns of joints beyond `link` are zero.
     """
     if not 1 <= link <= 7:
         raise ValueError(f"link: expected 1..7, got {link}")
@@ -150,13 +186,13 @@ def point_jacobian(frames: jax.Array, link: int, point) -> jax.Array:
 
 def geometric_jacobian(
     params: ArmParams,
-    q,
+    q: ArrayLike,
     link: int = 7,
-    point_local=None,
+    point_local: ArrayLike | None = None,
     world: bool = False,
     kin: Kinematics | None = None,
 ) -> jax.Array:
-    """(6, 7) geometric Jacobian [linear; angular] of a frame or a point of a link.
+    """Geometric Jacobian [linear; angular] of a frame or a point of a link.
 
     Args:
         q: (7,) rad.
@@ -164,6 +200,8 @@ def geometric_jacobian(
         point_local: (3,) m, the point in DH frame `link`; None for the frame origin.
         world: express in the world frame instead of the base frame.
         kin: the base-frame kinematics pass at q, if the caller has it (not with `world`).
+    Returns:
+        (6, 7), base (or world) frame: linear rows m/rad, angular rows rad/rad.
     """
     if kin is not None and world:
         raise ValueError("geometric_jacobian: kin is a base-frame pass; pass world=False")
@@ -179,26 +217,35 @@ def geometric_jacobian(
 
 class ToolJacobians(NamedTuple):
     """P6, P7 and their linear Jacobians (base frame), as the RCM law and the force estimate read
-    them."""
+    them.
 
-    p6: jax.Array  # (3,) m
-    p7: jax.Array  # (3,) m
-    J6: jax.Array  # (3, 7) linear Jacobian of P6; last column zero (eq. 3.15)
-    J7: jax.Array  # (3, 7) linear Jacobian of P7
+    p6, p7: (3,) m. J6: (3, 7) m/rad, linear Jacobian of P6; last column zero (eq. 3.15).
+    J7: (3, 7) m/rad, linear Jacobian of P7.
+    """
+
+    p6: jax.Array
+    p7: jax.Array
+    J6: jax.Array
+    J7: jax.Array
 
 
 def tool_jacobians(kin: Kinematics) -> ToolJacobians:
-    """P6, P7 and their linear Jacobians from one kinematics pass."""
+    """P6, P7 (3,) m and their linear Jacobians (3, 7) m/rad from one kinematics pass, in its
+    (base) frame: a `ToolJacobians`."""
     J6 = point_jacobian(kin.frames, 6, kin.p6)[:3]
     J7 = point_jacobian(kin.frames, 7, kin.p7)[:3]
     return ToolJacobians(kin.p6, kin.p7, J6, J7)
 
 
-def p6_p7_jacobians(params: ArmParams, q, world: bool = False, kin: Kinematics | None = None):
+def p6_p7_jacobians(
+    params: ArmParams, q: ArrayLike, world: bool = False, kin: Kinematics | None = None
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """Positions and linear Jacobians of P6 and P7.
 
-    Returns (p6 (3,) m, p7 (3,) m, J6 (3, 7), J7 (3, 7)); J6's last column is zero (eq. 3.15).
-    `kin`: the base-frame kinematics pass at q, if the caller has it (not with `world`).
+    q: (7,) rad. world: in the world frame instead of the base frame. kin: the base-frame
+    kinematics pass at q, if the caller has it (not with `world`).
+    Returns (p6 (3,) m, p7 (3,) m, J6 (3, 7) m/rad, J7 (3, 7) m/rad); J6's last column is zero
+    (eq. 3.15).
     """
     if world:
         if kin is not None:

@@ -14,18 +14,26 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from rcm_jax.core.dynamics import MassMatrixPass, crba, mass_matrix_and_derivative, rnea
 from rcm_jax.core.params import ArmParams
 
 
 class ObserverState(NamedTuple):
-    p_hat: jax.Array  # (7,) N*m*s, estimate of the generalized momentum B(q) qd
-    r: jax.Array  # (7,) N*m, residual = estimate of the external joint torque
+    """State of the momentum observer (`observer_init`, `observer_update`).
+
+    p_hat: (7,) N*m*s, estimate of the generalized momentum B(q) qd.
+    r: (7,) N*m, residual = estimate of the external joint torque.
+    """
+
+    p_hat: jax.Array
+    r: jax.Array
 
 
-def check_observer_gain(K0, dt, name: str = "K_0") -> None:
-    """Raise ValueError unless every K0_i dt lies in (0, 2) (concrete values only)."""
+def check_observer_gain(K0: ArrayLike, dt: float, name: str = "K_0") -> None:
+    """Raise ValueError naming `name` unless every K0_i dt lies in (0, 2) (concrete values
+    only). K0: (7,) 1/s; dt: () s."""
     k = np.asarray(K0, dtype=np.float64) * float(dt)
     if np.any(~np.isfinite(k)) or np.any(k <= 0) or np.any(k >= 2):
         i = int(np.argmax((k <= 0) | (k >= 2) | ~np.isfinite(k)))
@@ -35,27 +43,31 @@ def check_observer_gain(K0, dt, name: str = "K_0") -> None:
         )
 
 
-def observer_init(params: ArmParams, q0, qd0) -> ObserverState:
-    """p_hat(0) = B(q0) qd0, r(0) = 0."""
+def observer_init(params: ArmParams, q0: ArrayLike, qd0: ArrayLike) -> ObserverState:
+    """The observer matched to the arm's start: p_hat(0) = B(q0) qd0, r(0) = 0.
+
+    q0: (7,) rad; qd0: (7,) rad/s. Returns `ObserverState` (p_hat (7,) N*m*s, r (7,) N*m).
+    """
     q0 = jnp.asarray(q0)
     return ObserverState(crba(params, q0) @ qd0, jnp.zeros_like(q0))
 
 
 def observer_update(
     params: ArmParams,
-    K0,
+    K0: ArrayLike,
     state: ObserverState,
-    q,
-    qd,
-    tau,
-    dt,
-    B=None,
-    n=None,
+    q: ArrayLike,
+    qd: ArrayLike,
+    tau: ArrayLike,
+    dt: ArrayLike,
+    B: ArrayLike | None = None,
+    n: ArrayLike | None = None,
     mass: MassMatrixPass | None = None,
 ) -> ObserverState:
     """One sample of the observer.
 
     Args:
+        params: the observer's arm model. state: `ObserverState` of the previous sample.
         K0: (7,) 1/s observer gains; q: (7,) rad, qd: (7,) rad/s measured; tau: (7,) N*m the
         commanded joint torque of this sample; dt: () s.
         B: (7, 7) kg*m^2 B(q) if the caller has it (without `mass`).
@@ -64,7 +76,8 @@ def observer_update(
         this sample) if the caller has it; a closed loop computes it once for its joint
         controller and the observer.
     Returns:
-        the new state; its `r` is the residual of this sample, `K0 (B qd - p_hat)`.
+        the new `ObserverState`; its `r` (7,) N*m is the residual of this sample,
+        `K0 (B qd - p_hat)`, and its `p_hat` (7,) N*m*s the momentum estimate for the next.
     """
     with jax.named_scope("momentum_observer"):
         mass = mass_matrix_and_derivative(params, q, qd) if mass is None else mass
@@ -79,12 +92,14 @@ def observer_update(
 FORCE_DAMPING_EPS = 8.0  # Tikhonov damping of the force estimate, in machine epsilons
 
 
-def force_from_residual(J_c, r) -> jax.Array:
-    """f_hat = pinv(J_c^T) r (eq. 4.7): J_c (m, 7) contact Jacobian, r (7,) -> (m,).
+def force_from_residual(J_c: ArrayLike, r: ArrayLike) -> jax.Array:
+    """f_hat = pinv(J_c^T) r (eq. 4.7), in the frame of J_c (base in the closed loop).
 
-    m = 3 for a point force (linear RCM Jacobian) or 6 for a wrench (geometric Jacobian of the RCM
-    point: force and moment about it). Least squares through the normal equations, damped by
-    `8 eps trace(J J^T) / m` (eps of the dtype): at a singular pose (q0 = 0, where J_c has rank
+    J_c: (k, 7) contact Jacobian, linear rows m/rad (angular rows rad/rad); r: (7,) N*m
+    residual. Returns (k,): N for a point force (k = 3, the linear RCM Jacobian), or
+    [N x3, N*m x3] for a wrench (k = 6, the geometric Jacobian of the RCM point: force and
+    moment about it). Least squares through the normal equations, damped by
+    `8 eps trace(J J^T) / k` (eps of the dtype): at a singular pose (q0 = 0, where J_c has rank
     1) the unobservable force directions come out as 0 instead of NaN; elsewhere the relative
     bias is about 8 eps / sigma_min^2 (1e-5 in float32, 2e-14 in x64 at the working poses).
     """
@@ -94,9 +109,13 @@ def force_from_residual(J_c, r) -> jax.Array:
     return jnp.linalg.solve(A + mu2 * jnp.eye(m, dtype=A.dtype), J_c @ r)
 
 
-def force_in_sensor_frame(R_base_7, f_base, p_rcm_base, p_flange_base):
+def force_in_sensor_frame(
+    R_base_7: ArrayLike, f_base: ArrayLike, p_rcm_base: ArrayLike, p_flange_base: ArrayLike
+) -> tuple[jax.Array, jax.Array]:
     """Force and moment at the flange sensor (eq. 4.9), expressed in frame 7.
 
+    R_base_7: (3, 3) rotation base <- frame 7; f_base: (3,) N at the RCM point, base frame;
+    p_rcm_base, p_flange_base: (3,) m, base frame.
     Returns (f_7 (3,) N, m_7 (3,) N*m): the moment about the flange of a force at the RCM point.
     """
     m_base = jnp.cross(p_rcm_base - p_flange_base, f_base)

@@ -15,6 +15,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 N_JOINTS = 7
 
@@ -71,7 +72,8 @@ class ArmParams:
         """() m, distance from the wrist point P6 to the tool tip P7 along z7."""
         return self.flange_length + self.tool_length
 
-    def replace(self, **changes) -> ArmParams:
+    def replace(self, **changes: ArrayLike) -> ArmParams:
+        """A copy with the named fields replaced (shapes and units as above; not validated)."""
         return dataclasses.replace(self, **changes)
 
 
@@ -94,8 +96,11 @@ _SHAPES = {
 }
 
 
-def inertia_from_vector(v) -> np.ndarray:
-    """[Ixx, Iyy, Izz, Ixy, Ixz, Iyz] -> symmetric (3, 3) tensor. Accepts (..., 6)."""
+def inertia_from_vector(v: ArrayLike) -> np.ndarray:
+    """[Ixx, Iyy, Izz, Ixy, Ixz, Iyz] -> symmetric tensor.
+
+    v: (..., 6) kg*m^2. Returns (..., 3, 3) kg*m^2, float64 NumPy.
+    """
     v = np.asarray(v, dtype=np.float64)
     xx, yy, zz, xy, xz, yz = np.moveaxis(v, -1, 0)
     return np.stack(
@@ -103,8 +108,12 @@ def inertia_from_vector(v) -> np.ndarray:
     )
 
 
-def make_params(**fields) -> ArmParams:
+def make_params(**fields: ArrayLike) -> ArmParams:
     """Build `ArmParams` from array-likes, validating shapes, finiteness and masses.
+
+    fields: every `ArmParams` field by name, shapes and units as in its docstring (q_min: (7,)
+    rad, inertia: (7, 3, 3) kg*m^2, T_world_base: (4, 4) world <- base, ...); stored as float64
+    arrays when x64 is on (float32 otherwise).
 
     Raises ValueError naming the field (and link index) on bad input. Physical consistency of the
     inertias is *not* required here (see `inertia_consistency`).
@@ -144,7 +153,8 @@ def make_params(**fields) -> ArmParams:
 
 
 def load_params(path: str | Path | None = None) -> ArmParams:
-    """Load `ArmParams` from a TOML file laid out like the packaged `lwr4plus.toml`."""
+    """Load `ArmParams` from a TOML file laid out like the packaged `lwr4plus.toml` (SI units;
+    inertias as [Ixx, Iyy, Izz, Ixy, Ixz, Iyz] kg*m^2 per link); None: that packaged file."""
     if path is None:
         text = resources.files("rcm_jax.data").joinpath("lwr4plus.toml").read_text()
         where = "rcm_jax/data/lwr4plus.toml"
@@ -194,7 +204,8 @@ def thesis_scenario_table(path: str | Path | None = None) -> dict:
 
 
 def lwr4plus() -> ArmParams:
-    """The KUKA LWR 4+ parameters of the thesis (tables 2.1-2.3, eq. 5.8), dtype of JAX default."""
+    """The KUKA LWR 4+ parameters of the thesis (tables 2.1-2.3, eq. 5.8) as `ArmParams`
+    (shapes and SI units in its docstring), in JAX's default float dtype."""
     p = load_params()
     dtype = jnp.zeros(()).dtype  # float32 unless x64 is enabled
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), p)
@@ -226,7 +237,8 @@ def inertia_consistency(params: ArmParams, tol: float = 0.0) -> list[LinkConsist
     """Report, per link, whether its inertia tensor is physically consistent.
 
     Consistent means positive definite (smallest eigenvalue > tol) and the principal moments obey
-    the triangle inequality (each <= sum of the other two, with margin tol).
+    the triangle inequality (each <= sum of the other two, with margin tol); tol in kg*m^2.
+    Returns 7 `LinkConsistency` (eigenvalues in kg*m^2); concrete params only.
     """
     out = []
     for i, inertia in enumerate(np.asarray(params.inertia, dtype=np.float64)):
@@ -238,7 +250,8 @@ def inertia_consistency(params: ArmParams, tol: float = 0.0) -> list[LinkConsist
 
 
 def require_consistent(params: ArmParams, consumer: str, tol: float = 0.0) -> None:
-    """Raise ValueError naming every link whose inertia is not physically consistent."""
+    """Raise ValueError naming `consumer` and every link whose inertia is not physically
+    consistent (see `inertia_consistency`; tol in kg*m^2)."""
     bad = [r for r in inertia_consistency(params, tol) if not r.consistent]
     if bad:
         lines = "\n  ".join(r.describe() for r in bad)
@@ -249,8 +262,11 @@ def require_consistent(params: ArmParams, consumer: str, tol: float = 0.0) -> No
         )
 
 
-def check_shape(name: str, x, shape: tuple[int, ...]) -> jax.Array:
-    """Trace-time shape check for a per-arm argument; raises ValueError naming the argument."""
+def check_shape(name: str, x: ArrayLike, shape: tuple[int, ...]) -> jax.Array:
+    """Trace-time shape check for a per-arm argument; raises ValueError naming the argument.
+
+    x: any array-like of `shape` (e.g. (7,)). Returns it as a `jax.Array`.
+    """
     x = jnp.asarray(x)
     if x.shape != shape:
         raise ValueError(

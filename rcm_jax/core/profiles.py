@@ -20,6 +20,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike, DTypeLike
 
 DEFAULT_AMPLITUDES = dict(
     constant_N=3.0,
@@ -58,7 +59,8 @@ class ForceProfile:
     ramp_duration: jax.Array
     t_on: jax.Array
 
-    def __call__(self, t) -> jax.Array:
+    def __call__(self, t: ArrayLike) -> jax.Array:
+        """f(t) (see `force_at`): t () s -> (3,) N, world frame."""
         return force_at(self, t)
 
     @property
@@ -79,8 +81,8 @@ class ForceProfile:
         return jnp.sqrt(jnp.sum(peak**2))
 
 
-def force_at(profile: ForceProfile, t) -> jax.Array:
-    """f(t): (3,) N in the world frame."""
+def force_at(profile: ForceProfile, t: ArrayLike) -> jax.Array:
+    """The profile's force at a time. t: () s. Returns f(t): (3,) N, world frame."""
     s = t - profile.t_on
     two_pi = 2.0 * jnp.pi
     f = (
@@ -93,13 +95,15 @@ def force_at(profile: ForceProfile, t) -> jax.Array:
     return jnp.where(s >= 0.0, f, jnp.zeros_like(f))
 
 
-def no_force(dtype=None) -> ForceProfile:
+def no_force(dtype: DTypeLike | None = None) -> ForceProfile:
+    """The zero `ForceProfile`: every field 0 ((3,) N, N/s or () Hz, s leaves of `dtype`; None:
+    JAX's default float); the other profiles start from it."""
     dtype = dtype or jnp.zeros(()).dtype
     z3, z = jnp.zeros(3, dtype), jnp.zeros((), dtype)
     return ForceProfile(z3, z3, z, z3, z, z3, z, z3, z, z)
 
 
-def _direction(axis) -> jax.Array:
+def _direction(axis: str | ArrayLike) -> jax.Array:
     if isinstance(axis, str):
         try:
             return jnp.eye(3)["xyz".index(axis)]
@@ -108,13 +112,36 @@ def _direction(axis) -> jax.Array:
     return jnp.asarray(axis)
 
 
-def constant(amplitude, axis="x", t_on=0.0, dtype=None) -> ForceProfile:
+def constant(
+    amplitude: ArrayLike,
+    axis: str | ArrayLike = "x",
+    t_on: ArrayLike = 0.0,
+    dtype: DTypeLike | None = None,
+) -> ForceProfile:
+    """A constant force from t_on. amplitude: () N.
+
+    axis: 'x', 'y', 'z' (world axes) or a (3,) direction, not normalised (the force is the
+    amplitude times it); t_on: () s, the onset; dtype: of the leaves (None: JAX's default).
+    Returns the `ForceProfile` (world frame, N).
+    """
     p = no_force(dtype)
     u = _direction(axis).astype(p.constant.dtype)
     return dataclasses.replace(p, constant=amplitude * u, t_on=jnp.asarray(t_on, p.t_on.dtype))
 
 
-def square(amplitude, hz, axis="x", t_on=0.0, dtype=None) -> ForceProfile:
+def square(
+    amplitude: ArrayLike,
+    hz: ArrayLike,
+    axis: str | ArrayLike = "x",
+    t_on: ArrayLike = 0.0,
+    dtype: DTypeLike | None = None,
+) -> ForceProfile:
+    """A square wave +-amplitude from t_on. amplitude: () N; hz: () Hz.
+
+    axis: 'x', 'y', 'z' (world axes) or a (3,) direction, not normalised (the force is the
+    amplitude times it); t_on: () s, the onset; dtype: of the leaves (None: JAX's default).
+    Returns the `ForceProfile` (world frame, N).
+    """
     p = no_force(dtype)
     u = _direction(axis).astype(p.constant.dtype)
     return dataclasses.replace(
@@ -125,8 +152,20 @@ def square(amplitude, hz, axis="x", t_on=0.0, dtype=None) -> ForceProfile:
     )
 
 
-def sine(amplitude, hz, axis="x", t_on=0.0, dtype=None) -> ForceProfile:
-    """Breathing (0.2-0.3 Hz) or, at 1-1.5 Hz, heartbeat."""
+def sine(
+    amplitude: ArrayLike,
+    hz: ArrayLike,
+    axis: str | ArrayLike = "x",
+    t_on: ArrayLike = 0.0,
+    dtype: DTypeLike | None = None,
+) -> ForceProfile:
+    """A sine from t_on: breathing (0.2-0.3 Hz) or, at 1-1.5 Hz, heartbeat.
+
+    amplitude: () N; hz: () Hz.
+    axis: 'x', 'y', 'z' (world axes) or a (3,) direction, not normalised (the force is the
+    amplitude times it); t_on: () s, the onset; dtype: of the leaves (None: JAX's default).
+    Returns the `ForceProfile` (world frame, N).
+    """
     p = no_force(dtype)
     u = _direction(axis).astype(p.constant.dtype)
     return dataclasses.replace(
@@ -138,8 +177,21 @@ def sine(amplitude, hz, axis="x", t_on=0.0, dtype=None) -> ForceProfile:
 
 
 def breathing_heartbeat(
-    breathing_amp, breathing_hz, heartbeat_amp, heartbeat_hz, axis="x", t_on=0.0, dtype=None
+    breathing_amp: ArrayLike,
+    breathing_hz: ArrayLike,
+    heartbeat_amp: ArrayLike,
+    heartbeat_hz: ArrayLike,
+    axis: str | ArrayLike = "x",
+    t_on: ArrayLike = 0.0,
+    dtype: DTypeLike | None = None,
 ) -> ForceProfile:
+    """The sum of two sines from t_on, breathing and heartbeat, along one direction.
+
+    breathing_amp: () N; breathing_hz: () Hz; heartbeat_amp: () N; heartbeat_hz: () Hz.
+    axis: 'x', 'y', 'z' (world axes) or a (3,) direction, not normalised (the force is the
+    amplitude times it); t_on: () s, the onset; dtype: of the leaves (None: JAX's default).
+    Returns the `ForceProfile` (world frame, N).
+    """
     p = sine(breathing_amp, breathing_hz, axis, t_on, dtype)
     u = _direction(axis).astype(p.constant.dtype)
     return dataclasses.replace(
@@ -147,7 +199,20 @@ def breathing_heartbeat(
     )
 
 
-def ramp(rate, duration, axis="x", t_on=0.0, dtype=None) -> ForceProfile:
+def ramp(
+    rate: ArrayLike,
+    duration: ArrayLike,
+    axis: str | ArrayLike = "x",
+    t_on: ArrayLike = 0.0,
+    dtype: DTypeLike | None = None,
+) -> ForceProfile:
+    """A force rising at `rate` from t_on for `duration`, then held.
+
+    rate: () N/s; duration: () s.
+    axis: 'x', 'y', 'z' (world axes) or a (3,) direction, not normalised (the force is the
+    amplitude times it); t_on: () s, the onset; dtype: of the leaves (None: JAX's default).
+    Returns the `ForceProfile` (world frame, N).
+    """
     p = no_force(dtype)
     u = _direction(axis).astype(p.constant.dtype)
     return dataclasses.replace(
@@ -177,8 +242,10 @@ class TrocarContact:
     motion_amp: jax.Array
     motion_hz: jax.Array
 
-    def incision(self, t):
-        """(p_inc (3,) m, v_inc (3,) m/s) of the true incision point at time t."""
+    def incision(self, t: ArrayLike) -> tuple[jax.Array, jax.Array]:
+        """The true incision point at time t: () s.
+
+        Returns (p_inc (3,) m, v_inc (3,) m/s), world frame."""
         w = 2.0 * jnp.pi * self.motion_hz
         return (
             self.p_inc0 + self.motion_amp * jnp.sin(w * t),
@@ -186,17 +253,30 @@ class TrocarContact:
         )
 
 
-def no_contact(p_inc0, dtype=None) -> TrocarContact:
+def no_contact(p_inc0: ArrayLike, dtype: DTypeLike | None = None) -> TrocarContact:
+    """A switched-off contact (stiffness 0) whose incision rests at p_inc0: (3,) m, world.
+
+    dtype: of the leaves (None: JAX's default float). Returns the `TrocarContact`.
+    """
     dtype = dtype or jnp.zeros(()).dtype
     z = jnp.zeros((), dtype)
     return TrocarContact(z, z, jnp.asarray(p_inc0, dtype), jnp.zeros(3, dtype), z)
 
 
-def contact_force(contact: TrocarContact, t, p6, p7, v6, v7):
+def contact_force(
+    contact: TrocarContact,
+    t: ArrayLike,
+    p6: ArrayLike,
+    p7: ArrayLike,
+    v6: ArrayLike,
+    v7: ArrayLike,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Tissue force on the tool and where it acts.
 
     Args:
-        t: () s; p6, p7: (3,) m wrist point and tool tip (world); v6, v7: (3,) m/s their velocities.
+        contact: the `TrocarContact` (world frame).
+        t: () s; p6, p7: (3,) m wrist point and tool tip (world); v6, v7: (3,) m/s their velocities
+            (world).
     Returns:
         (f (3,) N world, p_c (3,) m the tool point at the incision, s () fraction along P6 -> P7).
     """

@@ -3,56 +3,83 @@
 Thesis chapter 3. The extended joint vector is `x = [q; lam]` (8,), `lam` in [0, 1] the fraction
 of the tool P6 -> P7 above the trocar. All functions are for one arm, in the base frame (z up);
 batch with `jax.vmap`. Gains are a pytree (`RCMGains`) so they can be vmapped and differentiated;
-structural choices are a static, hashable `ControlOptions`.
+structural choices are a `ControlOptions`: hashable, and a pytree with no leaves, so it works as a
+static argument of `jax.jit` and as an ordinary one (either way a new value compiles anew).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike, DTypeLike
 
 from rcm_jax.core.kinematics import Kinematics, kinematics_of, p6_p7_jacobians, tool_jacobians
 from rcm_jax.core.params import ArmParams, check_shape
 
 
-def rcm_point(p6, p7, lam) -> jax.Array:
-    """P_rcm = P6 + lam (P7 - P6) (eq. 3.5): (3,) m."""
+def rcm_point(p6: ArrayLike, p7: ArrayLike, lam: ArrayLike) -> jax.Array:
+    """P_rcm = P6 + lam (P7 - P6) (eq. 3.5).
+
+    p6, p7: (3,) m wrist point and tool tip (any one frame); lam: () fraction of P6 -> P7.
+    Returns (3,) m in the frame of p6 and p7.
+    """
     return p6 + lam * (p7 - p6)
 
 
-def rcm_jacobian(p6, p7, J6, J7, lam) -> jax.Array:
-    """J_RCM = [J6 + lam (J7 - J6), P7 - P6] (eq. 3.6): (3, 8), linear parts only."""
+def rcm_jacobian(
+    p6: ArrayLike, p7: ArrayLike, J6: ArrayLike, J7: ArrayLike, lam: ArrayLike
+) -> jax.Array:
+    """J_RCM = [J6 + lam (J7 - J6), P7 - P6] (eq. 3.6), linear parts only.
+
+    p6, p7: (3,) m; J6, J7: (3, 7) m/rad their linear Jacobians (the frame of p6, p7);
+    lam: () fraction. Returns (3, 8): columns 0-6 m/rad, column 7 (d/dlam) m.
+    """
     return jnp.concatenate([J6 + lam * (J7 - J6), (p7 - p6)[:, None]], axis=1)
 
 
-def rcm_point_of(params: ArmParams, q, lam) -> jax.Array:
-    """P_rcm for joint positions q (7,) rad and lam (): (3,) m in the base frame."""
+def rcm_point_of(params: ArmParams, q: ArrayLike, lam: ArrayLike) -> jax.Array:
+    """P_rcm at a configuration. q: (7,) rad; lam: () fraction. Returns (3,) m, base frame."""
     p6, p7, _, _ = p6_p7_jacobians(params, q)
     return rcm_point(p6, p7, lam)
 
 
-def rcm_jacobian_of(params: ArmParams, q, lam) -> jax.Array:
-    """J_RCM (3, 8) for joint positions q (7,) rad and lam ()."""
+def rcm_jacobian_of(params: ArmParams, q: ArrayLike, lam: ArrayLike) -> jax.Array:
+    """J_RCM at a configuration (eq. 3.6). q: (7,) rad; lam: () fraction.
+
+    Returns (3, 8), base frame: columns 0-6 m/rad, column 7 m.
+    """
     p6, p7, J6, J7 = p6_p7_jacobians(params, q)
     return rcm_jacobian(p6, p7, J6, J7, lam)
 
 
-def penetration_angle(p6, p_rcm) -> jax.Array:
-    """gamma (eq. 3.13): rad, elevation of P6 above the RCM point, in (-pi/2, pi/2)."""
+def penetration_angle(p6: ArrayLike, p_rcm: ArrayLike) -> jax.Array:
+    """gamma (eq. 3.13): the elevation of P6 above the RCM point.
+
+    p6, p_rcm: (3,) m, one frame with z up (base or world). Returns () rad in (-pi/2, pi/2).
+    """
     v = p6 - p_rcm
     horizontal = jnp.sqrt(v[0] ** 2 + v[1] ** 2 + 1e-30)  # NaN-safe gradient at 0
     return jnp.arctan2(v[2], horizontal)
 
 
-def p6_target(p_trocar, lambda_d, tool_offset, gamma, psi) -> jax.Array:
-    """P6 target that sets the penetration angle (eq. 3.13): (3,) m.
+def p6_target(
+    p_trocar: ArrayLike,
+    lambda_d: ArrayLike,
+    tool_offset: ArrayLike,
+    gamma: ArrayLike,
+    psi: ArrayLike,
+) -> jax.Array:
+    """P6 target that sets the penetration angle (eq. 3.13).
 
     `P6_d = P_trocar + lambda_d * L * (cos g cos psi, cos g sin psi, sin g)`: P6 lies `lambda_d L`
-    from the trocar, at elevation `gamma` and azimuth `psi` (rad, about the frame's z axis),
-    where L = |P7 - P6| = `tool_offset` (m).
+    from the trocar, at elevation `gamma` and azimuth `psi` about the frame's z axis.
+
+    p_trocar: (3,) m; lambda_d: () fraction; tool_offset: () m, L = |P7 - P6|;
+    gamma: () rad; psi: () rad. Returns (3,) m in the frame of p_trocar.
     """
     direction = jnp.stack(
         [jnp.cos(gamma) * jnp.cos(psi), jnp.cos(gamma) * jnp.sin(psi), jnp.sin(gamma)]
@@ -83,11 +110,12 @@ class RCMGains:
     lambda_margin: jax.Array
 
 
-def thesis_gains(dtype=None, K_range: float = 0.0) -> RCMGains:
-    """The gains of the thesis run (K_RCM = K_t = 0.5, K_lambda = 0.5, clamp 0.5).
+def thesis_gains(dtype: DTypeLike | None = None, K_range: float = 0.0) -> RCMGains:
+    """The gains of the thesis run (K_RCM = K_t = 0.5 1/s, K_lambda = 0.5 1/s, clamp 0.5).
 
     The thesis's joint-range term was never active (integer division `-(1/8)*q`), hence
-    `K_range = 0` by default; pass a positive value to enable the real one.
+    `K_range = 0` 1/s by default; pass a positive value to enable the real one. dtype: of the
+    leaves (None: JAX's default float).
     """
     dtype = dtype or jnp.zeros(()).dtype
 
@@ -105,9 +133,16 @@ def thesis_gains(dtype=None, K_range: float = 0.0) -> RCMGains:
     )
 
 
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=[],
+    meta_fields=["extended", "pinv", "weight_lambda"],
+)
 @dataclasses.dataclass(frozen=True)
 class ControlOptions:
-    """Static structure of the control law (hashable; pass as a static argument).
+    """Static structure of the control law: hashable and equal by value, and a pytree whose
+    fields are all static metadata (no leaves). Pass it to a jitted function either as a static
+    argument or as an ordinary one; a changed option compiles anew, an equal one does not.
 
     extended: use the extended task of eq. 3.10 (P6 target on top of the RCM) instead of eq. 3.8.
     pinv: 'dls' damped least squares (finite everywhere, also gradients at singularities) or
@@ -137,31 +172,40 @@ class RCMTarget:
     psi_d: jax.Array
 
 
-def scheduled_value(times, values, t) -> jax.Array:
-    """A piecewise-constant schedule at time t: `values[k]` for `times[k] <= t < times[k+1]`
-    (times (K,) s ascending, times[0] = 0; values (K,)); the last value holds after the end."""
+def scheduled_value(times: ArrayLike, values: ArrayLike, t: ArrayLike) -> jax.Array:
+    """A piecewise-constant schedule at time t: `values[k]` for `times[k] <= t < times[k+1]`;
+    the last value holds after the end.
+
+    times: (K,) s ascending, times[0] = 0; values: (K,) any unit; t: () s. Returns () of values.
+    """
     k = jnp.searchsorted(times, t, side="right") - 1
     return values[jnp.clip(k, 0, values.shape[0] - 1)]
 
 
 class RCMInfo(NamedTuple):
-    """What the control law saw, base frame (the second result of `rcm_control`)."""
+    """What the control law saw, base frame (the second result of `rcm_control`).
 
-    e_rcm: jax.Array  # (3,) m, P_trocar - P_rcm
-    e_t: jax.Array  # (3,) m, t_d - P6
-    p_rcm: jax.Array  # (3,) m, the RCM point
-    p6: jax.Array  # (3,) m, the wrist point
-    gamma: jax.Array  # () rad, penetration angle (eq. 3.13)
+    e_rcm: (3,) m, P_trocar - P_rcm. e_t: (3,) m, t_d - P6. p_rcm: (3,) m, the RCM point.
+    p6: (3,) m, the wrist point. gamma: () rad, penetration angle (eq. 3.13).
+    """
+
+    e_rcm: jax.Array
+    e_t: jax.Array
+    p_rcm: jax.Array
+    p6: jax.Array
+    gamma: jax.Array
 
     def __getitem__(self, key):
         # the law returned a dict before 0.2: info["e_rcm"] keeps working
         return getattr(self, key) if isinstance(key, str) else tuple.__getitem__(self, key)
 
 
-def pinv_dls(J, damping, weights=None) -> jax.Array:
-    """Damped least-squares inverse `W J^T (J W J^T + mu^2 I)^-1`: (n, m) for J (m, n).
+def pinv_dls(J: ArrayLike, damping: ArrayLike, weights: ArrayLike | None = None) -> jax.Array:
+    """Damped least-squares inverse `W J^T (J W J^T + mu^2 I)^-1`.
 
-    weights: (n,) diagonal of W (None for the identity); a zero weight freezes that coordinate.
+    J: (k, n) any unit; damping: () mu, in the unit of J's singular values (metres in the RCM
+    law); weights: (n,) dimensionless diagonal of W (None for the identity); a zero weight
+    freezes that coordinate. Returns (n, k), the inverse unit of J.
     """
     m = J.shape[0]
     JW = J if weights is None else J * weights
@@ -169,8 +213,11 @@ def pinv_dls(J, damping, weights=None) -> jax.Array:
     return jnp.linalg.solve(A, JW).T  # A symmetric: (A^-1 J W)^T = W J^T A^-1
 
 
-def pinv_exact(J, weights=None) -> jax.Array:
-    """Moore-Penrose pseudo-inverse by SVD, (n, m); weighted `W^1/2 (J W^1/2)^+` if weights."""
+def pinv_exact(J: ArrayLike, weights: ArrayLike | None = None) -> jax.Array:
+    """Moore-Penrose pseudo-inverse by SVD; weighted `W^1/2 (J W^1/2)^+` if weights.
+
+    J: (k, n) any unit; weights: (n,) dimensionless diagonal of W, or None. Returns (n, k).
+    """
     if weights is None:
         return jnp.linalg.pinv(J)
     # NaN-safe sqrt: a zero weight (lam at a bound) must not give an infinite derivative
@@ -179,11 +226,14 @@ def pinv_exact(J, weights=None) -> jax.Array:
     return s[:, None] * jnp.linalg.pinv(J * s)
 
 
-def lambda_weight(lam, margin) -> jax.Array:
+def lambda_weight(lam: ArrayLike, margin: ArrayLike) -> jax.Array:
     """Weight of lam in the pseudo-inverse: 1 inside [m, 1 - m], falling as a smoothstep to 0 at
     lam = 0 and lam = 1 (0 outside). With it, the primary task moves lam ever less near a bound
     and the joints take over, while the null-space lambda task (eq. 3.21) still acts on lam, so
-    lam cannot cross a bound that lambda_d lies inside (continuous time)."""
+    lam cannot cross a bound that lambda_d lies inside (continuous time).
+
+    lam: () fraction; margin: () fraction, the width m of the bands. Returns () in [0, 1].
+    """
 
     def smoothstep(x):
         x = jnp.clip(x, 0.0, 1.0)
@@ -192,19 +242,24 @@ def lambda_weight(lam, margin) -> jax.Array:
     return smoothstep(lam / margin) * smoothstep((1.0 - lam) / margin)
 
 
-def joint_range_gradient(q, q_min, q_max) -> jax.Array:
-    """dH/dq of H = 1/(2N) sum ((q_i - qbar_i)/(qM_i - qm_i))^2 (eq. 3.19): (7,) 1/rad.
+def joint_range_gradient(q: ArrayLike, q_min: ArrayLike, q_max: ArrayLike) -> jax.Array:
+    """dH/dq of H = 1/(2N) sum ((q_i - qbar_i)/(qM_i - qm_i))^2 (eq. 3.19).
 
     The thesis's eq. 3.20 drops the square of the range and assumes qbar = 0; its C++ computed
     `-(1/8)*q` in integer arithmetic, i.e. zero. This is the true gradient.
+
+    q, q_min, q_max: (N,) rad (N = 7 for the arm). Returns (N,) 1/rad.
     """
     n = q.shape[0]
     span = q_max - q_min
     return (q - 0.5 * (q_max + q_min)) / (n * span**2)
 
 
-def joint_range_cost(q, q_min, q_max) -> jax.Array:
-    """H_range(q) of eq. 3.19: () dimensionless, 0 at mid-range."""
+def joint_range_cost(q: ArrayLike, q_min: ArrayLike, q_max: ArrayLike) -> jax.Array:
+    """H_range(q) of eq. 3.19, 0 at mid-range.
+
+    q, q_min, q_max: (N,) rad (N = 7 for the arm). Returns () dimensionless.
+    """
     n = q.shape[0]
     return 0.5 / n * jnp.sum(((q - 0.5 * (q_max + q_min)) / (q_max - q_min)) ** 2)
 
@@ -212,8 +267,8 @@ def joint_range_cost(q, q_min, q_max) -> jax.Array:
 def rcm_control(
     params: ArmParams,
     gains: RCMGains,
-    q,
-    lam,
+    q: ArrayLike,
+    lam: ArrayLike,
     target: RCMTarget,
     options: ControlOptions = ControlOptions(),
     kin: Kinematics | None = None,
@@ -227,7 +282,9 @@ def rcm_control(
     projector `I - J^+ J` still annihilates the task (J (I - J^+ J) = 0 for any W).
 
     Args:
+        params: the controller's arm model. gains: `RCMGains`.
         q: (7,) rad; lam: () fraction of the tool above the trocar.
+        target: `RCMTarget`, base frame. options: `ControlOptions` (static structure).
         kin: the kinematics pass at q, if the caller has it.
     Returns:
         (xdot (8,) [rad/s x7, 1/s], `RCMInfo` with `e_rcm` (3,) m, `e_t` (3,) m, `p_rcm` (3,) m,

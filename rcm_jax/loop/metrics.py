@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from rcm_jax.loop.scenario import Scenario
 from rcm_jax.loop.sim import Trajectory
@@ -34,17 +35,31 @@ ESTIMATION_WINDOW = (
 
 
 class Metrics(NamedTuple):
-    rcm_error_max: jax.Array  # () m, after settle_time
-    rcm_error_rms: jax.Array  # () m
-    estimation_rms: jax.Array  # () N, |f_hat - f_ext| RMS after the observer settled
-    estimation_rms_rel: jax.Array  # () estimation_rms / force scale
-    estimation_rms_axis_rel: jax.Array  # (3,) per world axis, relative to the force scale
-    estimation_lag: jax.Array  # () s, shift of f_ext that best matches f_hat
-    force_scale: jax.Array  # () N, the profile's amplitude (or the contact force RMS; 0: none)
-    contact_force_rms: jax.Array  # () N, |f_ext| RMS after settle_time
-    contact_force_peak: jax.Array  # () N
-    joint_limit_margin: jax.Array  # () rad, smallest distance to a joint limit over the run
-    diverged: jax.Array  # () bool
+    """Summary of one trajectory (`trajectory_metrics`; `batch_metrics` adds a leading (B,)
+    axis). NaN: the metric's window holds no sample (see the module docstring).
+
+    rcm_error_max, rcm_error_rms: () m, |trocar_ref - P_rcm| after settle_time.
+    estimation_rms: () N, |f_hat - f_ext| RMS after the observer settled.
+    estimation_rms_rel: () dimensionless, estimation_rms / force_scale.
+    estimation_rms_axis_rel: (3,) dimensionless, per world axis, relative to force_scale.
+    estimation_lag: () s, the shift of f_ext that best matches f_hat.
+    force_scale: () N, the profile's amplitude (or the contact force RMS; 0: no force).
+    contact_force_rms: () N, |f_ext| RMS after settle_time; contact_force_peak: () N, its peak.
+    joint_limit_margin: () rad, smallest distance to a joint limit over the run.
+    diverged: () bool.
+    """
+
+    rcm_error_max: jax.Array
+    rcm_error_rms: jax.Array
+    estimation_rms: jax.Array
+    estimation_rms_rel: jax.Array
+    estimation_rms_axis_rel: jax.Array
+    estimation_lag: jax.Array
+    force_scale: jax.Array
+    contact_force_rms: jax.Array
+    contact_force_peak: jax.Array
+    joint_limit_margin: jax.Array
+    diverged: jax.Array
 
 
 def _masked_mean(x, mask):
@@ -76,8 +91,13 @@ def empty_windows(traj: Trajectory, sc: Scenario) -> list[str]:
     return names
 
 
-def trajectory_metrics(traj: Trajectory, sc: Scenario, q_min, q_max) -> Metrics:
-    """Metrics of one trajectory. q_min, q_max: (7,) rad joint limits."""
+def trajectory_metrics(
+    traj: Trajectory, sc: Scenario, q_min: ArrayLike, q_max: ArrayLike
+) -> Metrics:
+    """Metrics of one trajectory of `sc` (leaves (S, ...), world frame).
+
+    q_min, q_max: (7,) rad joint limits. Returns `Metrics` (() per metric, m, N, s, rad).
+    """
     traj = jax.tree_util.tree_map(jnp.asarray, traj)
     t = traj.t
     settled, estimating = _windows(t, sc)
@@ -150,13 +170,22 @@ def trajectory_metrics(traj: Trajectory, sc: Scenario, q_min, q_max) -> Metrics:
     )
 
 
-def batch_metrics(traj: Trajectory, scenarios: Scenario, q_min, q_max) -> Metrics:
-    """`trajectory_metrics` over a batch (leading axis on both)."""
+def batch_metrics(
+    traj: Trajectory, scenarios: Scenario, q_min: ArrayLike, q_max: ArrayLike
+) -> Metrics:
+    """`trajectory_metrics` over a batch: a leading (B,) axis on the leaves of both `traj`
+    ((B, S, ...)) and `scenarios`.
+
+    q_min, q_max: (7,) rad joint limits, shared. Returns `Metrics` with leaves (B,) (or (B, 3)).
+    """
     return jax.vmap(trajectory_metrics, in_axes=(0, 0, None, None))(traj, scenarios, q_min, q_max)
 
 
-def summarize(values, diverged):
-    """Mean of a batch of metric values over the members that did not diverge (NaN if none)."""
+def summarize(values: ArrayLike, diverged: ArrayLike) -> jax.Array:
+    """Mean of a batch of metric values over the members that did not diverge (NaN if none).
+
+    values: (B, ...) any unit; diverged: (B,) bool. Returns (...) in the unit of values.
+    """
     keep = ~jnp.asarray(diverged)
     v = jnp.asarray(values)
     w = keep.reshape(keep.shape + (1,) * (v.ndim - 1)).astype(v.dtype)

@@ -13,12 +13,14 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import DTypeLike
 
 from rcm_jax.core import profiles
 from rcm_jax.core.params import lwr4plus
@@ -79,6 +81,10 @@ class Scenario:
     Static: dt s, n_substeps, duration s, log_every, reaction ('off'|'threshold'|'admittance'),
     velocity ('true'|'difference'), options (ControlOptions), backend ('model'|'mjx').
     The scenario-file key behind each attribute: `rcm_jax.loop.schema.FIELDS`.
+
+    A pytree: the traced attributes are its leaves (under `simulate_batch`, each with a leading
+    batch axis), the static ones its metadata, compared by value (an equal scenario built anew
+    reuses a compiled program; a changed static attribute compiles anew).
     """
 
     trocar_world: jax.Array
@@ -117,9 +123,11 @@ class Scenario:
 
     @property
     def n_steps(self) -> int:
+        """The number of control steps, duration / dt."""
         return int(round(self.duration / self.dt))
 
-    def replace(self, **changes) -> Scenario:
+    def replace(self, **changes: Any) -> Scenario:
+        """A copy with the named attributes replaced (not validated; see `make_scenario`)."""
         return dataclasses.replace(self, **changes)
 
 
@@ -178,10 +186,11 @@ def _lwr_geometry() -> _Geometry:
     return _Geometry(*(round(float(x), 6) for x in lengths), *limits)
 
 
-def reach_distance(trocar_world, lam: float, gamma_deg: float) -> float:
+def reach_distance(trocar_world: Sequence[float], lam: float, gamma_deg: float) -> float:
     """m, a conservative distance from the shoulder to P6 with the tool through
-    `trocar_world` (3,) m at fraction `lam` and penetration angle `gamma_deg` (P6 on the side
-    toward the base); the arm reaches it if it is at most the shoulder-wrist reach."""
+    `trocar_world` (3,) m (world) at fraction `lam` and penetration angle `gamma_deg` (degrees;
+    P6 on the side toward the base); the arm reaches it if it is at most the shoulder-wrist
+    reach."""
     geo = _lwr_geometry()
     trocar_base_z = trocar_world[2] - geo.base_height
     horiz = math.hypot(trocar_world[0], trocar_world[1])
@@ -248,20 +257,27 @@ def _cross_checks(cfg: dict, source: str):
     check_reach(task, source)
 
 
-def scenario_from_config(cfg: dict, dtype=None) -> Scenario:
+def scenario_from_config(cfg: dict, dtype: DTypeLike | None = None) -> Scenario:
     """Build a `Scenario` from a validated config (see `validate`); where each key lands is
-    declared in `rcm_jax.loop.schema.FIELDS`."""
+    declared in `rcm_jax.loop.schema.FIELDS`. dtype: of the float leaves (None: JAX's
+    default)."""
     return Scenario(**schema.scenario_values(cfg, dtype or jnp.zeros(()).dtype))
 
 
 def make_scenario(
     overrides: dict | None = None,
-    dtype=None,
+    dtype: DTypeLike | None = None,
     source: str = "scenario",
     limits: Limits | None = DEFAULT_LIMITS,
 ) -> Scenario:
-    """A scenario from thesis defaults plus `overrides` ({section: {key: value}}), validated
-    (see `validate`)."""
+    """A scenario from thesis defaults plus `overrides`, validated (see `validate`).
+
+    overrides: {section: {key: value}} as in a scenario file, in the file's units
+    (`rcm_jax.loop.schema.FIELDS`: `task.trocar_world` (3,) m world, `task.gamma_deg` degrees,
+    `observer.K_0` (7,) 1/s, `timing.dt` s, ...). dtype: of the float leaves (None: JAX's
+    default). source: the name errors give. limits: the size limit of the run (None: none).
+    Returns one unbatched `Scenario` (SI units, radians; shapes in its docstring).
+    """
     return scenario_from_config(validate(overrides or {}, source, limits), dtype)
 
 
@@ -284,8 +300,14 @@ def merge_config(base: dict, over: dict) -> dict:
     return out
 
 
-def load_scenario(path: str | Path, dtype=None, limits: Limits | None = DEFAULT_LIMITS) -> Scenario:
+def load_scenario(
+    path: str | Path, dtype: DTypeLike | None = None, limits: Limits | None = DEFAULT_LIMITS
+) -> Scenario:
     """Read and validate a scenario TOML file (errors name the file and the key; see
-    `rcm_jax.loop.inputs.read_text` for the files refused)."""
+    `rcm_jax.loop.inputs.read_text` for the files refused).
+
+    The file's sections and keys and their units: `rcm_jax.loop.schema.FIELDS`; dtype and
+    limits as in `make_scenario`. Returns one unbatched `Scenario` (SI units, radians).
+    """
     doc, _ = read_toml(path)
     return make_scenario(doc, dtype, source=str(path), limits=limits)

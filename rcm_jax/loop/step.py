@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from rcm_jax.core import profiles
 from rcm_jax.core.dynamics import mass_matrix_and_derivative, rnea
@@ -43,56 +44,84 @@ DIVERGED_Q = 1e3  # rad: a joint beyond this (or any non-finite state) flags div
 
 
 class LoopState(NamedTuple):
-    q: jax.Array  # (7,) rad, simulated arm
-    qd: jax.Array  # (7,) rad/s
-    q_d: jax.Array  # (7,) rad, reference from the RCM law
-    lam: jax.Array  # ()
-    x_comp: jax.Array  # (8,) compensation of the compensated sum of [q_d; lam]
+    """The closed loop's state between two control steps (world frame unless named).
+
+    q: (7,) rad, qd: (7,) rad/s, the simulated arm. q_d: (7,) rad, the reference from the RCM
+    law; lam: () fraction, its lambda; x_comp: (8,) rad and fraction, the compensation of the
+    compensated sum of [q_d; lam]. observer: `ObserverState`. trocar_ref: (3,) m, the reference
+    that reaction moves. q_meas_prev: (7,) rad, for velocity by differences. key: the PRNG key
+    of the encoder noise. t: () s, = k dt. k: () int32 control steps taken (t from it: summing
+    dt drifts in float32). diverged: () bool.
+    """
+
+    q: jax.Array
+    qd: jax.Array
+    q_d: jax.Array
+    lam: jax.Array
+    x_comp: jax.Array
     observer: ObserverState
-    trocar_ref: jax.Array  # (3,) m world, the reference that reaction moves
-    q_meas_prev: jax.Array  # (7,) rad, for velocity by differences
+    trocar_ref: jax.Array
+    q_meas_prev: jax.Array
     key: jax.Array
-    t: jax.Array  # () s, = k dt
-    k: jax.Array  # () int32 control steps taken (t from it: summing dt drifts in float32)
-    diverged: jax.Array  # () bool
+    t: jax.Array
+    k: jax.Array
+    diverged: jax.Array
 
 
 class Trajectory(NamedTuple):
-    """Logged every `log_every` steps; leading axis = sample. World frame unless named."""
+    """Logged every `log_every` steps; leading axis = sample, S = n_steps / log_every (a batch
+    adds a leading (B,) axis). World frame unless named.
 
-    t: jax.Array  # (S,) s
-    q: jax.Array  # (S, 7) rad
-    qd: jax.Array  # (S, 7) rad/s
-    lam: jax.Array  # (S,)
-    lambda_d: jax.Array  # (S,)
-    p_rcm: jax.Array  # (S, 3) m, RCM point of the simulated arm
-    trocar_ref: jax.Array  # (S, 3) m
-    trocar_true: jax.Array  # (S, 3) m, the true incision point
-    f_ext: jax.Array  # (S, 3) N applied
-    f_hat: jax.Array  # (S, 3) N estimated, world (eq. 5.7)
-    f_hat_sensor: jax.Array  # (S, 3) N estimated, sensor frame 7 (eq. 4.9)
-    wrench_hat: jax.Array  # (S, 6) N, N*m 6-D estimate [f; m about the RCM point], world
-    tau_ext: jax.Array  # (S, 7) N*m true external joint torque J_c^T f_ext
-    residual: jax.Array  # (S, 7) N*m observer residual r
-    tau_cmd: jax.Array  # (S, 7) N*m commanded joint torque
-    e_rcm: jax.Array  # (S,) m, |trocar_ref - P_rcm| of the simulated arm
-    e_task: jax.Array  # (S,) m, |t_d - P6| of the simulated arm
-    diverged: jax.Array  # (S,) bool
+    t: (S,) s. q: (S, 7) rad; qd: (S, 7) rad/s. lam, lambda_d: (S,) fraction, lambda and its
+    reference. p_rcm: (S, 3) m, RCM point of the simulated arm. trocar_ref: (S, 3) m, the
+    reference; trocar_true: (S, 3) m, the true incision point. f_ext: (S, 3) N applied.
+    f_hat: (S, 3) N estimated (eq. 5.7). f_hat_sensor: (S, 3) N estimated, sensor frame 7
+    (eq. 4.9). wrench_hat: (S, 6) [N x3, N*m x3] 6-D estimate [f; m about the RCM point].
+    tau_ext: (S, 7) N*m true external joint torque J_c^T f_ext. residual: (S, 7) N*m observer
+    residual r. tau_cmd: (S, 7) N*m commanded joint torque. e_rcm: (S,) m, |trocar_ref - P_rcm|
+    of the simulated arm. e_task: (S,) m, |t_d - P6| of the simulated arm. diverged: (S,) bool.
+    """
+
+    t: jax.Array
+    q: jax.Array
+    qd: jax.Array
+    lam: jax.Array
+    lambda_d: jax.Array
+    p_rcm: jax.Array
+    trocar_ref: jax.Array
+    trocar_true: jax.Array
+    f_ext: jax.Array
+    f_hat: jax.Array
+    f_hat_sensor: jax.Array
+    wrench_hat: jax.Array
+    tau_ext: jax.Array
+    residual: jax.Array
+    tau_cmd: jax.Array
+    e_rcm: jax.Array
+    e_task: jax.Array
+    diverged: jax.Array
 
 
 class ToolState(NamedTuple):
-    """The tool of one arm in the world frame, with the base-frame pass it came from."""
+    """The tool of one arm in the world frame, with the base-frame pass it came from.
 
-    jac: ToolJacobians  # base frame: P6, P7 (3,) m and their linear Jacobians (3, 7)
-    p6: jax.Array  # (3,) m world
-    p7: jax.Array  # (3,) m world
-    v6: jax.Array  # (3,) m/s world
-    v7: jax.Array  # (3,) m/s world
-    p_rcm: jax.Array  # (3,) m world, P6 + lam (P7 - P6)
+    jac: `ToolJacobians`, base frame: P6, P7 (3,) m and their linear Jacobians (3, 7) m/rad.
+    p6, p7: (3,) m world. v6, v7: (3,) m/s world. p_rcm: (3,) m world, P6 + lam (P7 - P6).
+    """
+
+    jac: ToolJacobians
+    p6: jax.Array
+    p7: jax.Array
+    v6: jax.Array
+    v7: jax.Array
+    p_rcm: jax.Array
 
 
-def tool_state(params: ArmParams, kin: Kinematics, qd, lam) -> ToolState:
-    """World-frame P6, P7, their velocities and P_rcm from a kinematics pass (eq. 3.5, 5.8)."""
+def tool_state(params: ArmParams, kin: Kinematics, qd: ArrayLike, lam: ArrayLike) -> ToolState:
+    """World-frame P6, P7, their velocities and P_rcm from a kinematics pass (eq. 3.5, 5.8).
+
+    kin: the base-frame pass at q; qd: (7,) rad/s; lam: () fraction. Returns `ToolState`.
+    """
     jac = tool_jacobians(kin)
     R = params.T_world_base[:3, :3]
     t = params.T_world_base[:3, 3]
@@ -106,10 +135,14 @@ def tool_state(params: ArmParams, kin: Kinematics, qd, lam) -> ToolState:
     )
 
 
-def external_force(sc: Scenario, true: ArmParams, kin: Kinematics, qd, lam, t):
-    """The force on the tool of the simulated arm (kinematics pass `kin` at its q).
+def external_force(
+    sc: Scenario, true: ArmParams, kin: Kinematics, qd: ArrayLike, lam: ArrayLike, t: ArrayLike
+) -> tuple[jax.Array, jax.Array, ToolState]:
+    """The force on the tool of the simulated arm `true` (kinematics pass `kin` at its q):
+    the scenario's profile at the RCM point plus the trocar contact at the incision point.
 
-    Returns (world force (3,) N, its point in DH frame 7 (3,) m, the tool state)."""
+    qd: (7,) rad/s; lam: () fraction; t: () s.
+    Returns (world force (3,) N, its point in DH frame 7 (3,) m, the world `ToolState`)."""
     st = tool_state(true, kin, qd, lam)
     f_contact, _, s_c = profiles.contact_force(sc.contact, t, st.p6, st.p7, st.v6, st.v7)
     f_profile = profiles.force_at(sc.force, t)
@@ -122,6 +155,8 @@ def external_force(sc: Scenario, true: ArmParams, kin: Kinematics, qd, lam, t):
 
 
 def init_state(models: Models, sc: Scenario) -> LoopState:
+    """The loop state at t = 0: the arm at rest at `sc.q0` (7,) rad, lambda `sc.lambda0`, the
+    observer matched to it, the trocar reference at `sc.trocar_world` (3,) m world."""
     q0 = sc.q0
     zeros = jnp.zeros_like(q0)
     return LoopState(
@@ -140,8 +175,11 @@ def init_state(models: Models, sc: Scenario) -> LoopState:
     )
 
 
-def control_step(models: Models, sc: Scenario, s: LoopState):
-    """One control period. Returns (new state, logged row)."""
+def control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopState, Trajectory]:
+    """One control period of `sc.dt` s (see the module docstring).
+
+    Returns (the `LoopState` at t + dt, the logged row: a `Trajectory` without the sample axis,
+    the state at the period's start with this period's estimates)."""
     nominal, dt = models.nominal, sc.dt
     t = s.t
     # --- sensing

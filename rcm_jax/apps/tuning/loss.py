@@ -12,11 +12,14 @@ driver (`rcm_jax.apps.tuning.run`), which checkpoints, resumes and reports.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from rcm_jax.core.params import ArmParams
 from rcm_jax.loop import sim
@@ -34,9 +37,20 @@ SEARCH_BOX = {
 }
 
 
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=[],
+    meta_fields=["estimation", "rcm", "task", "torque", "joint_limit", "contact"],
+)
 @dataclasses.dataclass(frozen=True)
 class LossWeights:
-    """Weights of the loss terms (each term is dimensionless, see `loss_terms`)."""
+    """Weights of the loss terms (`LossTerms.total`), Python floats >= 0 in the inverse unit of
+    their term (see `LossTerms`).
+
+    Hashable and equal by value, and a pytree whose fields are all static metadata (no leaves):
+    pass it to a jitted function as a static argument or as an ordinary one; a changed weight
+    compiles anew, an equal one does not.
+    """
 
     estimation: float = 1.0
     rcm: float = 0.1  # per mm RMS RCM error
@@ -54,14 +68,26 @@ class LossWeights:
 
 
 class LossTerms(NamedTuple):
-    estimation: jax.Array  # RMS |f_hat - f_ext| / (force amplitude + contact scale), t >= settle
-    rcm: jax.Array  # RMS RCM error, mm
-    task: jax.Array  # RMS task error, mm
-    torque: jax.Array  # mean (tau / tau_max)^2
-    joint_limit: jax.Array  # mean squared intrusion into a 0.1 rad band at the limits, / 0.1^2
-    contact: jax.Array  # RMS |f_ext| of the trocar contact, N
+    """The loss terms of one trajectory (`loss_terms`), each (); averaged over a batch by the
+    loss of `make_loss`.
+
+    estimation: dimensionless, RMS |f_hat - f_ext| (N) / (force amplitude + contact scale, N),
+    t >= settle_time and t >= force onset. rcm: mm, RMS RCM error. task: mm, RMS P6 task error.
+    torque: dimensionless, mean (tau / tau_max)^2. joint_limit: dimensionless, mean squared
+    intrusion into a 0.1 rad band at the limits, / (0.1 rad)^2. contact: N, RMS |f_ext| of the
+    trocar contact.
+    """
+
+    estimation: jax.Array
+    rcm: jax.Array
+    task: jax.Array
+    torque: jax.Array
+    joint_limit: jax.Array
+    contact: jax.Array
 
     def total(self, w: LossWeights) -> jax.Array:
+        """The weighted sum, () dimensionless: sum of `w.<term> * <term>`; jit-able with `w` as
+        an ordinary or a static argument."""
         return (
             w.estimation * self.estimation
             + w.rcm * self.rcm
@@ -72,14 +98,18 @@ class LossTerms(NamedTuple):
         )
 
 
-def logit(p):
+def logit(p: ArrayLike) -> jax.Array:
     """log(p / (1 - p)) for p in (0, 1), the inverse of `jax.nn.sigmoid`: the parameter of the
-    observer gains, theta = logit(K0 dt)."""
+    observer gains, theta = logit(K0 dt). p: any shape, dimensionless; the result has its shape."""
     return jnp.log(p) - jnp.log1p(-p)
 
 
 def init(sc: Scenario, names: tuple[str, ...]) -> dict[str, jax.Array]:
-    """Unconstrained parameters theta for the gains of `sc` (one unbatched scenario)."""
+    """Unconstrained parameters theta for the gains of `sc` (one unbatched scenario).
+
+    names: from `TUNABLE`. Returns {name: theta} of the gain's shape: log of K_rcm, K_t (3,)
+    1/s, K_lambda, K_range () 1/s and K_react () m/(N*s); logit(K_0 dt) (7,) for K_0.
+    """
     unknown = [n for n in names if n not in TUNABLE]
     if unknown:
         raise ValueError(f"tune.params: unknown {unknown}; expected names from {list(TUNABLE)}")
@@ -96,16 +126,21 @@ def init(sc: Scenario, names: tuple[str, ...]) -> dict[str, jax.Array]:
     return theta
 
 
-def gains_of(theta: dict, dt: float) -> dict[str, jax.Array]:
-    """Physical gains from theta: K_rcm, K_t (3,) 1/s; K_0 (7,) 1/s; K_react () m/(N*s)."""
+def gains_of(theta: dict[str, ArrayLike], dt: float) -> dict[str, jax.Array]:
+    """Physical gains from theta (see `init`); dt: () s, the scenario's control period.
+
+    Returns {name: gain}: K_rcm, K_t (3,) 1/s; K_lambda, K_range () 1/s; K_0 (7,) 1/s;
+    K_react () m/(N*s).
+    """
     out = {}
     for n, v in theta.items():
         out[n] = jax.nn.sigmoid(v) / dt if n == "K_0" else jnp.exp(v)
     return out
 
 
-def apply_gains(theta: dict, sc: Scenario) -> Scenario:
-    """`sc` (batched or not) with the gains of theta broadcast into it."""
+def apply_gains(theta: dict[str, ArrayLike], sc: Scenario) -> Scenario:
+    """`sc` (batched or not) with the gains of theta (see `init`) broadcast into it, each
+    to the shape and dtype of the field it replaces."""
     g = gains_of(theta, sc.dt)
     gains = sc.gains
     changes = {}
@@ -123,7 +158,8 @@ def apply_gains(theta: dict, sc: Scenario) -> Scenario:
 
 
 def loss_terms(traj: sim.Trajectory, sc: Scenario, params: ArmParams) -> LossTerms:
-    """Loss terms of one trajectory (differentiable).
+    """Loss terms of one trajectory (leaves (S, ...)) of `sc` (differentiable); `params`
+    gives the torque and joint limits. Returns `LossTerms` (each (), units in its docstring).
 
     Every window is fixed by the scenario (`t >= settle_time`, and `t >= force.t_on` for the
     estimate), never by the tuned gains: a window that starts 5/K_0 after the force (as in
@@ -157,8 +193,12 @@ def loss_terms(traj: sim.Trajectory, sc: Scenario, params: ArmParams) -> LossTer
 
 def make_loss(
     params: ArmParams, weights: LossWeights, backend_batch: Scenario, remat: bool | str = "step"
-):
-    """loss(theta, batch) -> (scalar, LossTerms averaged over members); pure, jit-able.
+) -> Callable[[dict[str, jax.Array], Scenario], tuple[jax.Array, LossTerms]]:
+    """loss(theta, batch) -> (() dimensionless, LossTerms averaged over members); pure, jit-able.
+
+    `params` is the controller's model; `backend_batch` (a `Scenario`, batched or not) sets
+    the backend and dtype whose constants the loss closes over; `theta` as from `init`, and
+    `batch` a `Scenario` whose leaves carry a leading (B,) axis.
 
     `remat` is passed to `sim.rollout` ("step": one loop state kept per control step; "sample":
     one per logged sample, for one more forward pass)."""

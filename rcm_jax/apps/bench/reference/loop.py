@@ -15,7 +15,9 @@ processes (NumPy's small-array work holds the GIL). The inputs are those of
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import warnings
 
 import mujoco
 import numpy as np
@@ -188,9 +190,32 @@ def _subtree(spec: dict, name: str) -> dict:
     return {k.removeprefix(prefix): v for k, v in spec.items() if k.startswith(prefix)}
 
 
+@contextlib.contextmanager
+def mujoco_warnings_as_python():
+    """MuJoCo C's warnings (an unstable simulation's "Nan, Inf or huge value in QACC") as one
+    Python `RuntimeWarning` on leaving, instead of MuJoCo's default: a line on stdout and a
+    `MUJOCO_LOG.TXT` appended to in the working directory. The previous handler is restored."""
+    seen: list[str] = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(seen.append)
+    try:
+        yield seen
+    finally:
+        mujoco.set_mju_user_warning(previous)
+        if seen:
+            more = f" (and {len(seen) - 1} more)" if len(seen) > 1 else ""
+            warnings.warn(f"MuJoCo: {seen[0]}{more}", RuntimeWarning, stacklevel=3)
+
+
 def rollout_members(spec: dict, static: dict, n_steps: int) -> dict:
     """The closed loop for the members of `spec` (`spec.member_specs`), in this process:
-    the logged trajectory as `rcm_jax.apps.bench.reference.run.reference_rollout` returns it."""
+    the logged trajectory as `rcm_jax.apps.bench.reference.run.reference_rollout` returns it.
+    MuJoCo's warnings of a diverging member come as a RuntimeWarning (no log file written)."""
+    with mujoco_warnings_as_python():
+        return _rollout_members(spec, static, n_steps)
+
+
+def _rollout_members(spec: dict, static: dict, n_steps: int) -> dict:
     arm = ReferenceArm()
     m = arm.m
     dt, ns, le = static["dt"], static["n_substeps"], static["log_every"]
