@@ -126,6 +126,7 @@ _LAZY = {
     ),
     **dict.fromkeys(("Metrics", "batch_metrics", "trajectory_metrics"), "rcm_jax.loop.metrics"),
     "LossWeights": "rcm_jax.apps.tuning.loss",  # the tuning loss's weights (a static pytree)
+    **dict.fromkeys(("render_scenario", "render_trajectory"), "rcm_jax.apps.render"),  # video
 }
 
 # The flat package's modules (before the layers) -> their modules now.
@@ -208,6 +209,8 @@ __all__ = [
     "rcm_jacobian_of",
     "rcm_point",
     "rcm_point_of",
+    "render_scenario",
+    "render_trajectory",
     "require_consistent",
     "rnea",
     "rollout",

@@ -1,5 +1,5 @@
-"""Command line: `rcm-jax demo | reproduce | simulate | kinematic | tune | sweep | plot | bench |
-mjcf | consistent`."""
+"""Command line: `rcm-jax demo | reproduce | simulate | render | kinematic | tune | sweep | plot |
+bench | mjcf | consistent`."""
 
 from __future__ import annotations
 
@@ -162,6 +162,71 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _cmd_render(args) -> int:
+    from pathlib import Path
+
+    import jax
+    import numpy as np
+
+    from rcm_jax.apps import render
+    from rcm_jax.apps.progress import TextBar
+    from rcm_jax.apps.sweep.spec import NAME
+    from rcm_jax.loop import progress
+    from rcm_jax.loop.inputs import InputError
+    from rcm_jax.loop.scenario import load_fragment, validate
+    from rcm_jax.loop.sim import simulate
+
+    try:
+        gains = None
+        if args.gains:
+            gains = load_fragment(args.gains, source=f"--gains {args.gains}")
+            validate(gains, f"--gains {args.gains}")  # its values, named as its own
+        sc = render.load_render_scenario(
+            args.scenario, duration=args.duration, gains=gains, limits=_limits(args)
+        )
+        if args.backend:
+            sc = sc.replace(backend=args.backend)
+        stem = Path(args.scenario).stem
+        if args.out is None and not NAME.fullmatch(stem):
+            raise InputError(
+                f"{args.scenario}: its name {stem!r} is not a plain file name for "
+                "results/render/<name>.mp4; give --out"
+            )
+        out = render.check_video_path(
+            args.out if args.out is not None else Path("results") / "render" / f"{stem}.mp4",
+            "--out",
+        )
+        render.check_frame_options(args.width, args.height, args.fps, out.suffix.lower())
+        render.gl_backend(args.gl)  # a bad MUJOCO_GL is refused before the run
+        progress.set_reporter(TextBar(stem))
+        try:
+            traj = jax.tree_util.tree_map(np.asarray, simulate(sc, progress=True))
+        finally:
+            progress.set_reporter(None)
+        report = render.render_trajectory(
+            traj,
+            sc,
+            out,
+            fps=args.fps,
+            width=args.width,
+            height=args.height,
+            t_start=args.start,
+            backend=args.gl,
+            progress=TextBar(f"render {out.name}"),
+        )
+    except KeyboardInterrupt:
+        raise runtime.RunInterruptedError("render: interrupted; nothing was written") from None
+    except render.RenderError as err:
+        end_line()
+        print(f"rcm-jax render: error: {_one_line(err)}", file=sys.stderr)
+        return 2
+    if bool(np.any(traj.diverged)):
+        t_div = float(traj.t[np.argmax(traj.diverged)])
+        print(f"diverged at t = {t_div:.3f} s: later frames keep the last finite pose")
+    print(f"wrote {report.path}: {report.describe()}")
+    return 0
+
+
 def _cmd_sweep(args) -> int:
     from rcm_jax.apps.sweep import load_sweep, run_sweep
 
@@ -302,6 +367,38 @@ def main(argv=None) -> int:
     p.add_argument("--backend", choices=("model", "mjx"), default=None)
     _add_limits(p)
     p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("render", help="video of one scenario TOML in closed loop (MP4 or GIF)")
+    p.add_argument("scenario", help="scenario file, e.g. sweeps/scenarios/breathing_contact.toml")
+    p.add_argument(
+        "--out", default=None, help="video file, .mp4 or .gif (default results/render/NAME.mp4)"
+    )
+    p.add_argument(
+        "--fps", type=_number(float, 0, strict=True), default=20.0, help="frames/s (default 20)"
+    )
+    p.add_argument("--width", type=_number(int, 16), default=320, help="pixels (default 320)")
+    p.add_argument("--height", type=_number(int, 16), default=240, help="pixels (default 240)")
+    p.add_argument(
+        "--duration",
+        type=_number(float, 0, strict=True),
+        default=None,
+        help="simulated s, replacing the scenario's timing.duration",
+    )
+    p.add_argument(
+        "--start", type=_number(float, 0), default=None, help="first frame's time, s (default 0)"
+    )
+    p.add_argument("--backend", choices=("model", "mjx"), default=None, help="physics backend")
+    p.add_argument(
+        "--gl",
+        choices=("egl", "osmesa", "glfw"),
+        default=None,
+        help="OpenGL backend of MuJoCo's renderer (default: MUJOCO_GL, else egl)",
+    )
+    p.add_argument(
+        "--gains", default=None, help="scenario fragment merged into the scenario (tuned_gains)"
+    )
+    _add_limits(p)
+    p.set_defaults(func=_cmd_render)
 
     p = sub.add_parser("tune", help="tune gains by gradients through closed-loop rollouts")
     p.add_argument("file", help="tuning file, e.g. sweeps/tune_default.toml")

@@ -205,7 +205,7 @@ def run_reproduce(
         "motion_amp": [A["incision_motion_m"], A["incision_motion_m"], 0.0],
         "motion_hz": A["breathing_Hz"],
     }
-    contact_runs = {}
+    contact_runs, contact_scenarios = {}, {}
     for mode in ("off", "threshold", "admittance"):
         members = [
             make_scenario(
@@ -232,6 +232,7 @@ def run_reproduce(
         for i, k in enumerate(CONTACT_GAINS):
             tr_i = jax.tree_util.tree_map(lambda x, i=i: x[i], trb)
             contact_runs[(mode, k)] = tr_i
+            contact_scenarios[(mode, k)] = members[i]
             rows.append(
                 _metric_row(
                     f"6.19-6.20 trocar contact, K_RCM = {k:g}, reaction {mode}",
@@ -242,10 +243,62 @@ def run_reproduce(
     timings["6.19-6.20"] = time.perf_counter() - tt
     progress.set_reporter(None)
 
+    # ---- the simulator video of the thesis: the contact run with the reaction on ---------
+    run = ("admittance", CONTACT_GAINS[-1])
+    video = contact_video(out, contact_runs[run], contact_scenarios[run], quick, log)
+    if not isinstance(video, str):
+        timings["video"] = video.wall_s
+
     wall = time.perf_counter() - t0
-    _write(out, rows, timings, wall, backend, quick, gains)
+    _write(out, rows, timings, wall, backend, quick, gains, video)
     log(f"reproduce: wrote {out}/ in {wall:.1f} s")
     return rows
+
+
+VIDEO_NAME = "trocar_contact.mp4"
+# the video's window: one breathing period (4 s) from the end of the settle time, at 15 fps and
+# 400x300 (about 10 s to render on a 2-core CPU); quick runs (tests) render 4 small frames
+VIDEO_SECONDS, VIDEO_FPS, VIDEO_SIZE = 4.0, 15.0, (400, 300)
+QUICK_VIDEO = dict(seconds=0.3, fps=10.0, size=(160, 120))
+# the camera looks at a point 0.1 m above the trocar, moved 0.08 m in x and y towards the arm,
+# from 0.7 m: the wrist, the tool, the trocar and the arrows (the default frames the whole arm)
+VIDEO_LOOKAT_FROM_TROCAR, VIDEO_DISTANCE = (-0.08, -0.08, 0.1), 0.7
+
+
+def contact_video(out: Path, traj, sc, quick: bool = False, log=print):
+    """Render `VIDEO_NAME` in `out` from the trocar-contact run `traj` of scenario `sc`: the
+    window of `VIDEO_SECONDS` s from its settle time. Returns the `RenderReport`, or the reason
+    (a string, also logged) when this machine cannot render (no OpenGL context, no imageio):
+    the experiments' results are written either way."""
+    from rcm_jax.apps import render
+
+    seconds, fps, (width, height) = (
+        (QUICK_VIDEO["seconds"], QUICK_VIDEO["fps"], QUICK_VIDEO["size"])
+        if quick
+        else (VIDEO_SECONDS, VIDEO_FPS, VIDEO_SIZE)
+    )
+    start = float(np.asarray(sc.settle_time))
+    lookat = np.asarray(sc.trocar_world, np.float64) + np.asarray(VIDEO_LOOKAT_FROM_TROCAR)
+    camera = render.Camera(tuple(lookat.tolist()), VIDEO_DISTANCE)
+    try:
+        report = render.render_trajectory(
+            traj,
+            sc,
+            out / VIDEO_NAME,
+            fps=fps,
+            width=width,
+            height=height,
+            t_start=start,
+            t_end=start + seconds,
+            camera=camera,
+            progress=TextBar(f"video {VIDEO_NAME}"),
+        )
+    except render.RenderError as err:
+        reason = " ".join(str(err).split())
+        log(f"reproduce: no video: {reason}")
+        return reason
+    log(f"reproduce: wrote {report.path}: {report.describe()}")
+    return report
 
 
 def _fmt(v):
@@ -256,7 +309,7 @@ def _fmt(v):
     return str(v)
 
 
-def _write(out: Path, rows, timings, wall, backend, quick, gains=None):
+def _write(out: Path, rows, timings, wall, backend, quick, gains=None, video=None):
     keys = list(rows[0])
     with open(out / "metrics.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, keys)
@@ -331,4 +384,22 @@ def _write(out: Path, rows, timings, wall, backend, quick, gains=None):
         "reaction period (50 ms, V-REP's default step: the thesis does not state its rate; at "
         "1 kHz, 1 mm per control step runs away).",
     ]
+    if video is not None:
+        lines += ["", "## Video", ""]
+        if isinstance(video, str):
+            lines.append(f"Not rendered on this machine: {video}")
+        else:
+            from rcm_jax.apps.render import FORCE_SCALE
+
+            lines.append(
+                f"`{video.path.name}`: the trocar-contact run with the admittance reaction and "
+                f"K_RCM = K_t = {CONTACT_GAINS[-1]:g} /s from t = {video.t_first:g} s to "
+                f"{video.t_last:g} s, rendered by MuJoCo ({video.backend}): {video.frames} "
+                f"frames, {video.seconds:.1f} s of video at {video.fps:g} fps, "
+                f"{video.width}x{video.height}, {video.size}, render time "
+                f"{video.wall_s:.1f} s. The arm at the logged joint positions; the trocar "
+                "reference (red), the true incision point (black) and the RCM point (green); "
+                "the applied force (magenta arrow, its tip at the tool's point at the incision) "
+                f"and the estimated force (blue arrow, from the RCM point), {FORCE_SCALE:g} m/N."
+            )
     (out / "metrics.md").write_text("\n".join(lines) + "\n")
