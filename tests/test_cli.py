@@ -38,7 +38,8 @@ def test_use_full_precision_sets_the_process_default(monkeypatch):
         assert "HIGHEST" in _lowered_dot()
         monkeypatch.setenv("JAX_DEFAULT_MATMUL_PRECISION", "default")
         jax.config.update("jax_default_matmul_precision", before)
-        assert rcm_jax.use_full_precision() is False  # the variable wins
+        with pytest.warns(RuntimeWarning, match="JAX_DEFAULT_MATMUL_PRECISION='default' is set"):
+            assert rcm_jax.use_full_precision() is False  # the variable wins
         assert "HIGHEST" not in _lowered_dot()
     finally:
         jax.config.update("jax_default_matmul_precision", before)

@@ -160,3 +160,41 @@ def test_a_batch_of_arms_is_refused_naming_the_field():
             rcm_jax.simulate(sc, params=batch)
         with pytest.raises(TypeError, match="expected an rcm_jax.ArmParams"):
             rcm_jax.simulate(sc, params={"a": p.a})
+
+
+@pytest.mark.float32
+def test_another_arm_in_float32_is_fitted_from_the_tables_exact_inertias():
+    """The CLI and JAX's default run float32: the table's inertias rounded to float32 are
+    fitted from their exact values (the rounded set has no consistent twin), and the table
+    itself in float32 is the packaged model."""
+    table = rcm_jax.lwr4plus()
+    assert table.mass.dtype == jnp.float32
+    arm = sim.simulated_arm(table)
+    assert arm.mjcf is None  # the packaged MJCF
+    other = _other_arm(table)
+    true = sim.simulated_arm(other, "mjx").true
+    assert true.mass.dtype == jnp.float32
+    assert all(r.consistent for r in inertia_consistency(true))
+    np.testing.assert_array_equal(np.asarray(true.tool_length), np.asarray(other.tool_length))
+    q = jnp.asarray(rcm_jax.Q_CONV)
+    np.testing.assert_allclose(
+        rcm_jax.rnea(true, q, jnp.zeros(7), jnp.zeros(7)),
+        rcm_jax.rnea(other, q, jnp.zeros(7), jnp.zeros(7)),
+        rtol=0,
+        atol=1e-4,  # N*m: float32 rounding of ~50 N*m torques
+    )
+
+
+def test_bad_arm_values_are_refused_naming_the_field():
+    with jax.enable_x64(True):
+        sc = rcm_jax.make_scenario(TINY)
+        p = rcm_jax.lwr4plus()
+        cases = {
+            r"params: ArmParams\.tool_length: non-finite": p.replace(tool_length=jnp.nan),
+            r"params: ArmParams\.mass: link 3 has mass -1\.0 kg": p.replace(
+                mass=p.mass.at[2].set(-1.0)
+            ),
+        }
+        for message, bad in cases.items():
+            with pytest.raises(ValueError, match=message):
+                rcm_jax.simulate(sc, params=bad)

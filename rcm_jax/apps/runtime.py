@@ -126,6 +126,13 @@ def use_full_precision() -> bool:
     import jax
 
     if os.environ.get("JAX_DEFAULT_MATMUL_PRECISION"):
+        warnings.warn(
+            "rcm_jax.use_full_precision: JAX_DEFAULT_MATMUL_PRECISION="
+            f"{os.environ['JAX_DEFAULT_MATMUL_PRECISION']!r} is set and wins; the process keeps "
+            "it (unset it for full float32 matrix products)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
         return False
     jax.config.update("jax_default_matmul_precision", "highest")
     return True

@@ -11,6 +11,6 @@ scenario, checked against limits before anything is allocated).
 
 May import: the standard library, NumPy, JAX, MuJoCo/MJX, `rcm_jax.core` and the loop's own
 modules; never `rcm_jax.apps` or `rcm_jax` itself (tests/test_layers.py checks it). It reads
-files (scenario TOML, the committed MJCF) but never writes one and never sets process state.
+files (scenario TOML, the packaged MJCF) but never writes one and never sets process state.
 The closed-loop API is exported by `rcm_jax` (`Scenario`, `simulate`, `batch_metrics`, ...).
 """

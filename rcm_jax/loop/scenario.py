@@ -78,8 +78,13 @@ class Scenario:
     Sensing: noise_std () rad encoder noise, seed () int. Mismatch of the simulated arm against
     the controller's model: mass_scale, com_scale, inertia_scale (7,) factors; joint_damping (7,)
     N*m*s/rad and coulomb (7,) N*m unmodelled friction. settle_time () s: metrics start here.
+    Holding the RCM under force (`rcm_jax.loop.step`): windup () rad, the largest gap between
+    the reference chain and the measured arm when the law runs on the arm; K_comp () the gain of
+    the external-torque compensation.
     Static: dt s, n_substeps, duration s, log_every, reaction ('off'|'threshold'|'admittance'),
-    velocity ('true'|'difference'), options (ControlOptions), backend ('model'|'mjx').
+    velocity ('true'|'difference'), rcm_feedback ('reference'|'measured': the chain the RCM law
+    reads), compensation ('none'|'residual'|'force'), options (ControlOptions), backend
+    ('model'|'mjx').
     The scenario-file key behind each attribute: `rcm_jax.loop.schema.FIELDS`.
 
     A pytree: the traced attributes are its leaves (under `simulate_batch`, each with a leading
@@ -112,12 +117,16 @@ class Scenario:
     joint_damping: jax.Array
     coulomb: jax.Array
     settle_time: jax.Array
+    windup: jax.Array
+    K_comp: jax.Array
     dt: float = _STATIC["dt"]
     n_substeps: int = _STATIC["n_substeps"]
     duration: float = _STATIC["duration"]
     log_every: int = _STATIC["log_every"]
     reaction: str = _STATIC["reaction"]
     velocity: str = _STATIC["velocity"]
+    rcm_feedback: str = _STATIC["rcm_feedback"]
+    compensation: str = _STATIC["compensation"]
     options: ControlOptions = _STATIC["options"]
     backend: str = _STATIC["backend"]
 

@@ -178,9 +178,17 @@ FIELDS: tuple[Field, ...] = (
           to="options.pinv", static=True),
     Field("control", "weight_lambda", "bool", (), True, "", "weighted lambda",
           to="options.weight_lambda", static=True),
+    Field("control", "feedback", "str", (), "reference", "", "RCM law on",
+          ("reference", "measured"), to="rcm_feedback", static=True),
+    Field("control", "windup", "float", (), 0.05, "rad", "reference-arm gap limit", "pos",
+          to="windup", high=10.0),
     # torque: the computed-torque joint controller
     Field("torque", "K_P", "float", (7,), [2500.0] * 7, "1/s^2", "K_P", "nonneg", to="K_P"),
     Field("torque", "K_D", "float", (7,), [100.0] * 7, "1/s", "K_D", "nonneg", to="K_D"),
+    Field("torque", "compensation", "str", (), "none", "", "external-torque compensation",
+          ("none", "residual", "force"), to="compensation", static=True),
+    Field("torque", "K_comp", "float", (), 1.0, "-", "compensation gain", "nonneg",
+          to="K_comp", high=2.0),
     # observer: the momentum observer's gains (eq. 4.10)
     Field("observer", "K_0", "float", (7,), _T["K_0"], "1/s", "K_0", "pos", to="K_0"),
     # timing: the program's step, length and logging stride; metrics start at settle_time

@@ -61,6 +61,7 @@ __all__ = [
     "physics_model",
     "rollout",
     "run",
+    "SimulatedArm",
     "simulated_arm",
     "run_batch_jit",
     "run_jit",
@@ -206,15 +207,18 @@ run_batch_jit = jax.jit(jax.vmap(run, in_axes=(None, 0, None)), static_argnums=2
 
 @_constant_cache(maxsize=4)
 def default_params(dtype_name: str) -> ArmParams:
-    """`lwr4plus()` in a dtype ('float32', 'float64'); cached."""
+    """`lwr4plus()` in a dtype ('float32', 'float64'; float64 needs x64); cached."""
     from rcm_jax.core.params import lwr4plus
 
-    return lwr4plus()
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype_name), lwr4plus())
 
 
 def _concrete(params: ArmParams, caller: str) -> dict[str, np.ndarray]:
-    """The leaves of one arm's `params` as NumPy arrays; TypeError for traced ones, ValueError
-    for a batch of arms or a wrong shape."""
+    """The leaves of one arm's `params` as NumPy arrays, validated (`make_params`' checks:
+    shapes, finite values, positive masses, ordered limits, a proper base rotation). TypeError
+    for traced leaves or another type, ValueError naming the field otherwise."""
+    from rcm_jax.core.params import make_params
+
     if not isinstance(params, ArmParams):
         raise TypeError(f"{caller}: params: expected an rcm_jax.ArmParams, got {type(params)!r}")
     out = {}
@@ -231,86 +235,123 @@ def _concrete(params: ArmParams, caller: str) -> dict[str, np.ndarray]:
                 "`rcm_jax.loop.sim.run(inputs, sc)` inside it; to differentiate with respect "
                 "to the arm, call `rcm_jax.rollout(Models(nominal, true), sc)` with both arms."
             ) from e
-    table = default_params(str(jnp.zeros(()).dtype))
-    for name in out:
-        shape = np.shape(getattr(table, name))
-        if out[name].shape != shape:
+    table = _table64()
+    for name, v in out.items():
+        if v.shape != table[name].shape:
             raise ValueError(
-                f"{caller}: params.{name}: expected shape {shape} (one arm), got "
-                f"{out[name].shape}; simulate one arm per call (batch scenarios, not arms)"
+                f"{caller}: params.{name}: expected shape {table[name].shape} (one arm), got "
+                f"{v.shape}; simulate one arm per call (batch scenarios, not arms)"
             )
+    try:
+        make_params(**out)
+    except ValueError as e:
+        raise ValueError(f"{caller}: params: {e}") from None
     return out
 
 
-class _Arm(NamedTuple):
-    true: ArmParams
-    mjx_base: Any
+@functools.cache
+def _table64() -> dict[str, np.ndarray]:
+    """The thesis table's fields as float64 NumPy arrays."""
+    from rcm_jax.core.params import load_params
+
+    with jax.ensure_compile_time_eval(), jax.enable_x64(True):
+        return {k: np.asarray(v, np.float64) for k, v in dataclasses.asdict(load_params()).items()}
 
 
-_ARMS: dict[tuple, _Arm] = {}  # (content digest, dtype, backend) -> the simulated arm; per process
-_MAX_ARMS = 8
+INERTIALS = ("mass", "com", "inertia")
 
 
-def simulated_arm(params: ArmParams, backend: str = "model", caller: str = "simulate") -> _Arm:
-    """The simulated arm of nominal parameters `params` (concrete, one arm): `(true, mjx_base)`.
+class SimulatedArm(NamedTuple):
+    """The simulated arm of a nominal `ArmParams` (`simulated_arm`)."""
+
+    true: ArmParams  # the nominal arm with consistent inertias of the same joint-space dynamics
+    mjx_base: Any  # its constraint-free MJX model (backend 'mjx'), else None
+    mjcf: str | None  # its MJCF text; None: the packaged model (`rcm_jax.loop.mjcf.load_model`)
+
+
+_ARMS: dict[tuple[str, str], tuple[ArmParams, str | None]] = {}  # (digest, dtype) -> (true, MJCF)
+_MJX: dict[tuple[str, str], Any] = {}  # (digest, dtype) -> MJX model of an arm's MJCF
+_MAX_ARMS = 8  # per process; the oldest goes first
+
+
+def simulated_arm(
+    params: ArmParams, backend: str = "model", caller: str = "simulate"
+) -> SimulatedArm:
+    """The simulated arm of nominal parameters `params` (concrete, one arm, validated).
 
     `true` has every field of `params` (kinematics, friction, limits, gravity, base) and
     physically consistent inertias with the joint-space dynamics of `params`:
-    - the thesis table (`lwr4plus()`, any dtype): the packaged MJCF's inertials, its fitted
-      consistent twin;
-    - parameters whose inertias are consistent already: `params` itself;
-    - any other: `physically_consistent(params)`, fitted in float64 (about 10 s, once per
-      process for each distinct parameter set).
+    - the thesis table (`lwr4plus()`, in any float dtype): the packaged MJCF's inertials, its
+      fitted consistent twin;
+    - parameters whose inertias are consistent already: `params` themselves;
+    - any other: `physically_consistent` of `params` in float64 (about 10 s, once per process for
+      each distinct parameter set), where each number equal to the table's rounded to the
+      caller's dtype enters at the table's exact value (float32's pi/2 would couple the axes).
+      ValueError naming params.mass/com/inertia if no consistent set is found.
     `mjx_base` (backend 'mjx' only, else None) is the constraint-free MJX model of `true`: the
-    packaged MJCF for the table, otherwise an MJCF written from `true` (`mjcf_xml`).
+    packaged MJCF for the table, else an MJCF written from `true` (`mjcf_xml`), also `mjcf`.
     """
     values = _concrete(params, caller)
     dtype = str(values["mass"].dtype)
     digest = hashlib.sha256()
     for name, v in values.items():
         digest.update(f"{name}:{v.dtype}:{v.shape}".encode() + v.tobytes())
-    key = (digest.hexdigest(), dtype, backend)
-    if key not in _ARMS:
-        with jax.ensure_compile_time_eval():
-            arm = _build_arm(values, dtype, backend)
-        if len(_ARMS) >= _MAX_ARMS:
-            _ARMS.pop(next(iter(_ARMS)))
-        _ARMS[key] = arm
-    return _ARMS[key]
+    key = (digest.hexdigest(), dtype)
+    with jax.ensure_compile_time_eval():
+        if key not in _ARMS:
+            if len(_ARMS) >= _MAX_ARMS:
+                old = next(iter(_ARMS))
+                _ARMS.pop(old), _MJX.pop(old, None)
+            _ARMS[key] = _build_arm(values, dtype, caller)
+        true, text = _ARMS[key]
+        mjx_base = None
+        if backend == "mjx":
+            if text is None:
+                mjx_base = base_mjx_model_of(dtype)
+            else:
+                if key not in _MJX:
+                    import mujoco
+                    from mujoco import mjx
+
+                    from rcm_jax.loop.mjcf import free_constraints
+
+                    model = free_constraints(mujoco.MjModel.from_xml_string(text))
+                    _MJX[key] = mjx.put_model(model, impl="jax")
+                mjx_base = _MJX[key]
+    return SimulatedArm(true, mjx_base, text)
 
 
-def _build_arm(values: dict[str, np.ndarray], dtype: str, backend: str) -> _Arm:
+def _build_arm(values: dict[str, np.ndarray], dtype: str, caller: str):
     from rcm_jax.core.params import inertia_consistency
 
     params = ArmParams(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
-    table = default_params(dtype)
-    if all(np.array_equal(values[k], np.asarray(getattr(table, k))) for k in values):
-        true = params.replace(**consistent_inertials(dtype))
-        return _Arm(true, base_mjx_model_of(dtype) if backend == "mjx" else None)
+    table = _table64()
+    rounded = {k: table[k].astype(dtype) for k in table}
+    if all(np.array_equal(values[k], rounded[k]) for k in values):
+        return params.replace(**consistent_inertials(dtype)), None
+    # each number that is the table's rounded to dtype is taken at the table's exact value:
+    # float32's alpha = pi/2 (cos = -4e-8) couples axes and leaves no consistent twin
+    source = {k: np.where(values[k] == rounded[k], table[k], values[k]) for k in values}
+    from rcm_jax.loop.mjcf import mjcf_xml
+
     with jax.enable_x64(True):
-        p64 = ArmParams(**{k: jnp.asarray(v, "float64") for k, v in values.items()})
+        p64 = ArmParams(**{k: jnp.asarray(v, "float64") for k, v in source.items()})
         if all(r.consistent for r in inertia_consistency(p64, tol=1e-9)):
             true64 = p64
         else:
             from rcm_jax.core.identification import physically_consistent
 
-            true64 = physically_consistent(p64)
-        text = None
-        if backend == "mjx":
-            from rcm_jax.loop.mjcf import mjcf_xml
-
-            text = mjcf_xml(true64)
-        true64 = {k: np.asarray(getattr(true64, k)) for k in ("mass", "com", "inertia")}
-    true = params.replace(**{k: jnp.asarray(v, dtype) for k, v in true64.items()})
-    if text is None:
-        return _Arm(true, None)
-    import mujoco
-    from mujoco import mjx
-
-    from rcm_jax.loop.mjcf import free_constraints
-
-    model = free_constraints(mujoco.MjModel.from_xml_string(text))
-    return _Arm(true, mjx.put_model(model, impl="jax"))
+            try:
+                true64 = physically_consistent(p64)
+            except RuntimeError as e:
+                raise ValueError(
+                    f"{caller}: params.mass/com/inertia: no physically consistent inertias "
+                    f"with the same joint-space dynamics were found ({e}); pass consistent "
+                    "inertias (`rcm_jax.inertia_consistency` reports each link)"
+                ) from None
+        text = mjcf_xml(true64, source="rcm_jax.loop.sim.simulated_arm from the caller's arm")
+        inertials = {k: np.asarray(getattr(true64, k)) for k in INERTIALS}
+    return params.replace(**{k: jnp.asarray(v, dtype) for k, v in inertials.items()}), text
 
 
 def inputs_for(sc: Scenario, params: ArmParams | None = None) -> SimInputs:
@@ -319,9 +360,11 @@ def inputs_for(sc: Scenario, params: ArmParams | None = None) -> SimInputs:
     (`simulated_arm`: their kinematics and joint-space dynamics, consistent inertias), and, for
     `sc.backend == 'mjx'`, that arm's MJX model. Never a mixture of the caller's arm and the
     packaged MJCF."""
-    nominal = default_params(str(jnp.zeros(()).dtype)) if params is None else params
-    arm = simulated_arm(nominal, sc.backend, caller="inputs_for")
-    return SimInputs(nominal, arm.true, arm.mjx_base)
+    if params is None:
+        nominal = default_params(str(jnp.zeros(()).dtype))
+        return SimInputs(nominal, *simulated_arm(nominal, sc.backend, caller="inputs_for")[:2])
+    arm = simulated_arm(params, sc.backend, caller="inputs_for")
+    return SimInputs(params, arm.true, arm.mjx_base)
 
 
 def simulate(sc: Scenario, params: ArmParams | None = None, progress: bool = False) -> Trajectory:

@@ -1,11 +1,25 @@
 """One control period of the closed loop: the loop state, the logged row, and the step.
 
 One control step (dt): sense (encoder noise; velocity true or by differences as in the thesis
-code) -> RCM control law on the reference chain -> integrate (q_d, lambda) -> computed-torque
-joint controller on the nominal model -> external force at the tool's RCM point -> physics
+code) -> RCM control law on the reference chain (the thesis's loop, `control.feedback =
+"reference"`) or on the measured arm ("measured") -> integrate (q_d, lambda) -> computed-torque
+joint controller on the nominal model, optionally cancelling the estimated external torque
+(`torque.compensation`) -> external force at the tool's RCM point -> physics
 (`n_substeps` semi-implicit Euler steps of `dt / n_substeps`, `rcm_jax.loop.physics`) -> momentum
 observer (`Bdot qd` by `jax.jvp`) -> `f_hat = pinv(J_c^T) r` in base, world (eq. 5.7) and sensor
 frame (eq. 4.9) -> reaction moves the trocar reference.
+
+Holding the RCM under force. On the reference chain the law never sees the real arm: a force
+f deflects the arm from q_d by the servo's static compliance, `J_c B^-1 J_c^T f / K_P` at the
+RCM point (about 2 mm/N here), and the RCM error stays. With `feedback = "measured"` the law
+reads the measured joints and q_d integrates its command, so q_d - q becomes the integral
+action that holds the RCM point under a constant force (the error decays with the outer loop's
+K_RCM, which must stay well below the joint servo's sqrt(K_P) = 50 rad/s; the encoder noise
+enters the command through K_RCM); `control.windup` bounds q_d - q (no wind-up when the arm is
+held). The compensation (`compensation_torque`) cancels the estimated external torque within
+the observer's bandwidth K_0, so a force barely deflects the arm in the first place; the two
+act together. Reaction ("admittance") moves the trocar reference with the estimate, and with
+"measured" the RCM point follows the moved reference on the real arm.
 
 Each configuration's kinematics is computed once per step (`rcm_jax.core.kinematics.kinematics`):
 the reference chain q_d (read by the RCM law), the measurement q_meas (one forward-mode pass gives
@@ -139,14 +153,16 @@ def external_force(
     sc: Scenario, true: ArmParams, kin: Kinematics, qd: ArrayLike, lam: ArrayLike, t: ArrayLike
 ) -> tuple[jax.Array, jax.Array, ToolState]:
     """The force on the tool of the simulated arm `true` (kinematics pass `kin` at its q):
-    the scenario's profile at the RCM point plus the trocar contact at the incision point.
+    the scenario's profile plus the trocar contact, summed and applied at one point of the tool:
+    the incision point when the scenario has contact (stiffness > 0), else the RCM point.
 
     qd: (7,) rad/s; lam: () fraction; t: () s.
     Returns (world force (3,) N, its point in DH frame 7 (3,) m, the world `ToolState`)."""
     st = tool_state(true, kin, qd, lam)
     f_contact, _, s_c = profiles.contact_force(sc.contact, t, st.p6, st.p7, st.v6, st.v7)
     f_profile = profiles.force_at(sc.force, t)
-    # The profile acts at the RCM point, the tissue at the incision point of the tool.
+    # One point for the sum: the incision point with contact (the profile then acts there too,
+    # a few mm from the RCM point once the RCM holds), else the RCM point.
     lam_c = jnp.where(sc.contact.stiffness > 0, s_c, lam)
     p_app_b = st.jac.p6 + lam_c * (st.jac.p7 - st.jac.p6)
     T7 = kin.frames[7]
@@ -175,6 +191,28 @@ def init_state(models: Models, sc: Scenario) -> LoopState:
     )
 
 
+def compensation_torque(sc: Scenario, kin: Kinematics, s: LoopState) -> jax.Array:
+    """(7,) N*m, the external joint torque that the joint controller cancels
+    (`tau -= K_comp * this`), from the observer's residual of the previous period:
+
+    - 'residual': r itself, every external joint torque the observer sees. With an exact model
+      r follows tau_ext through K_0 / (s + K_0) whatever the controller commands (the observer
+      is driven by the commanded torque), so the compensation adds no feedback loop and a
+      constant force is cancelled entirely after the observer's lag. With a model error D (mass
+      mismatch, unmodelled friction) r also holds D, and cancelling it feeds D back: stable while
+      the error stays a fraction of the modelled torque (checked by the study's mismatch runs);
+      encoder noise enters the torque through K_0.
+    - 'force': J_c^T f_hat with f_hat = pinv(J_c^T) r, the part of r that a force at the RCM
+      point explains (at this period's kinematics and the previous lambda): model errors that
+      are not such a force are not fed back.
+    """
+    if sc.compensation == "residual":
+        return s.observer.r
+    jac = tool_jacobians(kin)
+    J_c = jac.J6 + s.lam * (jac.J7 - jac.J6)
+    return J_c.T @ force_from_residual(J_c, s.observer.r)
+
+
 def control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopState, Trajectory]:
     """One control period of `sc.dt` s (see the module docstring).
 
@@ -186,7 +224,7 @@ def control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopState,
     key, k_noise = jax.random.split(s.key)
     q_meas = s.q + sc.noise_std * jax.random.normal(k_noise, (7,), s.q.dtype)
     qd_meas = (q_meas - s.q_meas_prev) / dt if sc.velocity == "difference" else s.qd
-    # --- RCM control law on the reference chain (base frame)
+    # --- RCM control law (base frame) on the reference chain (the thesis) or on the measured arm
     lambda_d = scheduled_value(sc.schedule_times, sc.schedule_values, t)
     target = RCMTarget(
         world_to_base(nominal, s.trocar_ref),
@@ -194,14 +232,28 @@ def control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopState,
         sc.gamma_d,
         azimuth_world_to_base(nominal, sc.psi_d_world),
     )
-    xdot, _ = rcm_control(nominal, sc.gains, s.q_d, s.lam, target, sc.options)
+    on_arm = sc.rcm_feedback == "measured"
+    if on_arm:
+        with jax.named_scope("joint_controller"):
+            meas = mass_matrix_and_derivative(nominal, q_meas, qd_meas)  # kinematics, B, Bdot
+        xdot, _ = rcm_control(nominal, sc.gains, q_meas, s.lam, target, sc.options, kin=meas.kin)
+    else:
+        xdot, _ = rcm_control(nominal, sc.gains, s.q_d, s.lam, target, sc.options)
     x_d, x_comp = kahan_add(jnp.concatenate([s.q_d, s.lam[None]]), s.x_comp, dt * xdot)
     q_d, lam = x_d[:7], jnp.clip(x_d[7], 0.0, 1.0)
+    if on_arm:  # no wind-up: the reference stays within `windup` rad of the measured arm
+        gap = q_d - q_meas
+        held = jnp.abs(gap) > sc.windup
+        q_d = q_meas + jnp.clip(gap, -sc.windup, sc.windup)
+        x_comp = x_comp.at[:7].set(jnp.where(held, 0.0, x_comp[:7]))
     # --- computed-torque joint controller on the nominal model
     with jax.named_scope("joint_controller"):
-        meas = mass_matrix_and_derivative(nominal, q_meas, qd_meas)  # kinematics, B, Bdot
+        if not on_arm:
+            meas = mass_matrix_and_derivative(nominal, q_meas, qd_meas)  # kinematics, B, Bdot
         n = rnea(nominal, q_meas, qd_meas, jnp.zeros_like(q_meas), kin=meas.kin)
         tau = meas.B @ (sc.K_P * (q_d - q_meas) + sc.K_D * (xdot[:7] - qd_meas)) + n
+        if sc.compensation != "none":
+            tau = tau - sc.K_comp * compensation_torque(sc, meas.kin, s)
     # --- environment and physics
     kin_true = kinematics(models.true, s.q)
     f_world, p_local, st_true = external_force(sc, models.true, kin_true, s.qd, s.lam, t)

@@ -1,5 +1,5 @@
 """What the CPU references read, without rcm_jax's kernels: the parameter table in float64
-NumPy, the committed MJCF model, and random arm states inside the table's limits.
+NumPy, the packaged MJCF model, and random arm states inside the table's limits.
 
 Read without JAX, so that float32 JAX sessions still get the table's exact decimals.
 """
@@ -76,7 +76,7 @@ def random_states(n: int, seed: int | np.random.Generator = 0, limits=None):
 
 @functools.lru_cache(maxsize=1)
 def mjcf_model():
-    """The committed MJCF as a `mujoco.MjModel`, constraint-free (as `sim.base_mjx_model`);
+    """The packaged MJCF as a `mujoco.MjModel`, constraint-free (as `sim.base_mjx_model`);
     loaded once per process. Shared: copy it before changing an option."""
     from rcm_jax.loop.mjcf import load_model
 

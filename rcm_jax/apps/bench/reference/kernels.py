@@ -2,7 +2,7 @@
 
 Batched inverse dynamics, mass matrix, Coriolis matrix and Jacobians with Pinocchio (`pin`, a
 test-only dependency; `rneaInParallel` over a `ModelPool`, the others a Python loop) and with
-MuJoCo C (`mj_*` on the committed MJCF looped in Python, one `MjData` per worker thread or
+MuJoCo C (`mj_*` on the packaged MJCF looped in Python, one `MjData` per worker thread or
 process; one physics step of the batch also by `mujoco.rollout`, whose loop runs in C). The
 bindings release the GIL inside each mj_* call (measured: two threads stepping a 2000-body model
 run 1.95x one), but a call on this 7-joint arm costs 0.2-2 us, about what the Python around it
