@@ -37,8 +37,7 @@ lint: $(VENV)/.installed-test
 # Regenerate mjcf/lwr4plus.xml from the fitted physically consistent parameters, and its copy
 # in the package data (what the loaders read; tests/test_mjcf.py checks the two are identical).
 mjcf: $(VENV)/.installed
-	JAX_PLATFORMS=cpu $(BIN)/rcm-jax mjcf --out mjcf/lwr4plus.xml
-	cp mjcf/lwr4plus.xml rcm_jax/data/lwr4plus.xml
+	JAX_PLATFORMS=cpu $(BIN)/rcm-jax mjcf
 
 clean-venv:
 	rm -rf $(VENV)

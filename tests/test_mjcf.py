@@ -238,3 +238,19 @@ def test_rotation_to_quaternion_is_exact_for_half_turns_and_small_angles():
         mujoco.mju_quat2Mat(back, quat)
         assert quat[0] >= 0
         np.testing.assert_allclose(back.reshape(3, 3), R, rtol=0, atol=1e-15)
+
+
+def test_mjcf_command_by_default_writes_both_copies_of_a_checkout(fit_once, monkeypatch, capsys):
+    """`make mjcf` (`rcm-jax mjcf` without --out): the readable copy and the package data, the
+    same text, so the two cannot drift apart (writes captured, the checkout left alone)."""
+    from rcm_jax.apps import files
+
+    written = {}
+    monkeypatch.setattr(files, "atomic_write", lambda path, text: written.setdefault(path, text))
+    assert main(["mjcf"]) == 0
+    assert sorted(written) == sorted(
+        [str(REPO / "mjcf" / "lwr4plus.xml"), str(REPO / "rcm_jax" / "data" / "lwr4plus.xml")]
+    )
+    for text in written.values():
+        assert text == model_text()
+    assert capsys.readouterr().out.count("wrote ") == 2

@@ -1,7 +1,7 @@
 """The committed result stores were computed by the code in this checkout.
 
-A sweep store (`results/<name>/meta.json`) and a tuning checkpoint (`results/*/checkpoint.npz`)
-record the digest of rcm_jax's numeric layers and of their application's package
+A sweep store (`results/<name>/meta.json`) and a tuning checkpoint (`results/*/checkpoint.npz`,
+`results/*/*/checkpoint.npz`) record the digest of rcm_jax's numeric layers and of their application's package
 (`rcm_jax.apps.provenance.code_digest`). Rerunning
 their command refuses a store of other code, so a stale committed store would both misstate
 where its numbers came from and break the README's commands. After an edit to a numerical
@@ -20,7 +20,11 @@ from rcm_jax.apps import provenance
 from rcm_jax.apps.sweep import store
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
-STORES = sorted(RESULTS.glob("*/meta.json")) + sorted(RESULTS.glob("*/checkpoint.npz"))
+STORES = (
+    sorted(RESULTS.glob("*/meta.json"))
+    + sorted(RESULTS.glob("*/checkpoint.npz"))
+    + sorted(RESULTS.glob("*/*/checkpoint.npz"))  # e.g. rcm_under_force/tuning
+)
 
 
 def _code_hash(path: Path) -> str | None:

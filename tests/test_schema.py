@@ -39,6 +39,9 @@ def test_every_scenario_attribute_is_declared_and_static_exactly_when_the_schema
         "log_every",
         "reaction",
         "velocity",
+        "rcm_feedback",
+        "compensation",
+        "residual_filter_hz",
         "options",
         "backend",
     }
@@ -170,6 +173,9 @@ def test_fields_that_fix_the_compiled_program():
         "control.pinv",
         "control.weight_lambda",
         "sim.backend",
+        "control.feedback",
+        "torque.compensation",
+        "observer.filter_hz",
         "task.lambda_schedule",
         "task.lambda_schedule_times",
     }

@@ -211,6 +211,7 @@ def _physical(sc):
         K_react=sc.K_react,
         K_lambda=sc.gains.K_lambda,
         K_range=sc.gains.K_range,
+        K_comp=sc.K_comp,
     )
 
 
@@ -547,7 +548,7 @@ def test_gains_fragment_parses_and_round_trips_the_gains():
         for i, (k, v) in enumerate(theta0.items())
     }
     doc = tomllib.loads(tune.gains_fragment(theta, sc.dt))
-    assert set(doc) == {"control", "observer", "reaction"}
+    assert set(doc) == {"control", "torque", "observer", "reaction"}
     parsed = make_scenario(doc)
     want = tune.gains_of(theta, sc.dt)
     got = _physical(parsed)

@@ -1,5 +1,5 @@
 """Command line: `rcm-jax demo | reproduce | simulate | render | kinematic | tune | sweep | plot |
-bench | mjcf | consistent`."""
+force-study | bench | mjcf | consistent`."""
 
 from __future__ import annotations
 
@@ -165,16 +165,12 @@ def _cmd_simulate(args) -> int:
 def _cmd_render(args) -> int:
     from pathlib import Path
 
-    import jax
-    import numpy as np
-
     from rcm_jax.apps import render
     from rcm_jax.apps.progress import TextBar
     from rcm_jax.apps.sweep.spec import NAME
     from rcm_jax.loop import progress
     from rcm_jax.loop.inputs import InputError
     from rcm_jax.loop.scenario import load_fragment, validate
-    from rcm_jax.loop.sim import simulate
 
     try:
         gains = None
@@ -197,32 +193,29 @@ def _cmd_render(args) -> int:
             "--out",
         )
         render.check_frame_options(args.width, args.height, args.fps, out.suffix.lower())
-        render.gl_backend(args.gl)  # a bad MUJOCO_GL is refused before the run
+        render.check_window(sc, args.start, start_option="--start")
         progress.set_reporter(TextBar(stem))
-        try:
-            traj = jax.tree_util.tree_map(np.asarray, simulate(sc, progress=True))
+        try:  # render_scenario creates the GL context (or fails) before it simulates
+            report = render.render_scenario(
+                sc,
+                out,
+                fps=args.fps,
+                width=args.width,
+                height=args.height,
+                t_start=args.start,
+                backend=args.gl,
+                progress=TextBar(f"render {out.name}"),
+            )
         finally:
             progress.set_reporter(None)
-        report = render.render_trajectory(
-            traj,
-            sc,
-            out,
-            fps=args.fps,
-            width=args.width,
-            height=args.height,
-            t_start=args.start,
-            backend=args.gl,
-            progress=TextBar(f"render {out.name}"),
-        )
     except KeyboardInterrupt:
         raise runtime.RunInterruptedError("render: interrupted; nothing was written") from None
     except render.RenderError as err:
         end_line()
         print(f"rcm-jax render: error: {_one_line(err)}", file=sys.stderr)
         return 2
-    if bool(np.any(traj.diverged)):
-        t_div = float(traj.t[np.argmax(traj.diverged)])
-        print(f"diverged at t = {t_div:.3f} s: later frames keep the last finite pose")
+    if report.diverged_at is not None:
+        print(f"diverged at t = {report.diverged_at:.3f} s: later frames keep the last finite pose")
     print(f"wrote {report.path}: {report.describe()}")
     return 0
 
@@ -296,12 +289,36 @@ def _cmd_mjcf(args) -> int:
     from rcm_jax.loop.inputs import InputError
     from rcm_jax.loop.mjcf import consistent_mjcf_xml
 
-    if Path(args.out).is_dir():
-        raise InputError(f"--out {args.out}: is a folder; expected a file name")
-    check_output_dir(Path(args.out).parent if str(args.out).strip() else "", "--out")
+    outs = [args.out]
+    if args.out is None:  # the checkout's copy for people to read, and the package data
+        import rcm_jax
+
+        packaged = Path(rcm_jax.__file__).resolve().parent / "data" / "lwr4plus.xml"
+        checkout = packaged.parents[2]
+        if (checkout / "mjcf").is_dir():  # a source checkout, not an installed wheel
+            outs = [str(checkout / "mjcf" / "lwr4plus.xml"), str(packaged)]
+        else:
+            outs = ["mjcf/lwr4plus.xml"]
+    for out in outs:
+        if Path(out).is_dir():
+            raise InputError(f"--out {out}: is a folder; expected a file name")
+        check_output_dir(Path(out).parent if str(out).strip() else "", "--out")
     text, report = consistent_mjcf_xml(trocar_world=tuple(args.trocar))
-    path = atomic_write(args.out, text)
-    print(f"wrote {path}: {report.describe()}")
+    for out in outs:
+        print(f"wrote {atomic_write(out, text)}: {report.describe()}")
+    return 0
+
+
+def _cmd_force_study(args) -> int:
+    from pathlib import Path
+
+    from rcm_jax.apps.files import check_output_dir
+    from rcm_jax.apps.force_study import run_study
+
+    check_output_dir(args.out, "--out")
+    tuned = None if args.tuned in ("", "none") else Path(args.tuned)
+    report = run_study(Path(args.out), tuned)
+    print(f"force-study: wrote {report} and its CSV and figures")
     return 0
 
 
@@ -458,8 +475,23 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="write the report here (markdown)")
     p.set_defaults(func=_cmd_bench)
 
+    p = sub.add_parser(
+        "force-study", help="the RCM under tool-tissue force -> results/rcm_under_force"
+    )
+    p.add_argument("--out", default="results/rcm_under_force")
+    p.add_argument(
+        "--tuned",
+        default="results/rcm_under_force/tuning/tuned_gains.toml",
+        help="the tuned row's gains (`rcm-jax tune sweeps/tune_force.toml`); none: no such row",
+    )
+    p.set_defaults(func=_cmd_force_study)
+
     p = sub.add_parser("mjcf", help="fit consistent inertias and write the MJCF model")
-    p.add_argument("--out", default="mjcf/lwr4plus.xml")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="default: mjcf/lwr4plus.xml and, in a source checkout, the package's copy",
+    )
     p.add_argument("--trocar", type=_number(float), nargs=3, default=(0.5, 0.5, 0.0), metavar="X")
     p.set_defaults(func=_cmd_mjcf)
 

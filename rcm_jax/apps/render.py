@@ -1,8 +1,10 @@
 """Video of a closed-loop run: MuJoCo draws the arm, the loop's points and the two forces.
 
-Each frame is the arm of the MJCF model (`rcm_jax.loop.mjcf.load_model`) at the logged joint
-positions `traj.q`, rendered by `mujoco.Renderer` from a fixed free camera, with markers added to
-the scene (world frame, as the trajectory logs them):
+Each frame is the simulated arm's MJCF model at the logged joint positions `traj.q`, rendered by
+`mujoco.Renderer` from a fixed free camera: the packaged model (`rcm_jax.loop.mjcf.load_model`)
+for the thesis table, else the MJCF text of the caller's arm (`mjcf=`; `render_scenario(params=)`
+takes it from `rcm_jax.loop.sim.simulated_arm`), so that the drawn tool is the one whose points
+the run logged. Markers are added to the scene (world frame, as the trajectory logs them):
 
 - the trocar reference `trocar_ref` (red sphere; reaction moves it), the true incision point
   `trocar_true` (black sphere) and the tool's RCM point `p_rcm` (green sphere);
@@ -25,8 +27,11 @@ temporary file renamed into place at the end: an interrupted render leaves no pa
 Headless OpenGL: MuJoCo chooses its GL backend from `MUJOCO_GL` once, when `mujoco` is first
 imported. `open_renderer` sets `MUJOCO_GL=egl` when it is unset and mujoco not yet imported, and
 builds the requested backend's context itself otherwise, so that a process that imported mujoco
-earlier (with another backend) still renders headless. A context that cannot be created raises
-`RenderError` naming `MUJOCO_GL`, the backend and what to install.
+earlier (with another backend) still renders headless. `gl_backend` reads MUJOCO_GL as MuJoCo does
+(its aliases of glfw included); a value that gives no context rcm_jax builds, and a context that
+cannot be created, raise `RenderError` naming `MUJOCO_GL`, the backend and what to install or set.
+`render_scenario` (and the CLI) create the context before simulating: a machine that cannot
+render says so at once.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import platform
 import sys
 import time
 import warnings
@@ -56,7 +62,15 @@ if TYPE_CHECKING:
 
 FORCE_SCALE = 0.2  # m of arrow per N of force (contact forces are ~0.5-1 N: 10-20 cm)
 SUFFIXES = (".mp4", ".gif")
-BACKENDS = ("egl", "osmesa", "glfw")  # MUJOCO_GL values that give an offscreen context
+BACKENDS = ("egl", "osmesa", "glfw")  # the OpenGL backends whose offscreen context rcm_jax builds
+# MUJOCO_GL as MuJoCo reads it (mujoco/rendering/classic/gl_context.py of MuJoCo 4.0): lower
+# case, stripped; these values switch its rendering off ...
+GL_DISABLED = ("disable", "disabled", "off", "false", "0")
+# ... these choose its default context: glfw on Linux and Windows (CGL, then glfw, on macOS)
+GL_DEFAULT_ALIASES = ("enable", "enabled", "on", "true", "1")
+# ... and these are a platform's own: 'glx' (Linux) and 'wgl' (Windows) choose glfw too (MuJoCo
+# imports mujoco.glfw for every value there but egl and osmesa); 'cgl' macOS's CGL, not built here
+GL_PLATFORM_VALUES = {"Linux": ("glx", "egl", "osmesa"), "Windows": ("wgl",), "Darwin": ("cgl",)}
 DEFAULT_FPS = 20.0
 DEFAULT_SIZE = (320, 240)  # width, height in pixels
 
@@ -114,6 +128,7 @@ class RenderReport(NamedTuple):
     height: int
     fps: float
     backend: str  # the OpenGL backend used ('egl', 'osmesa', 'glfw')
+    diverged_at: float | None = None  # s, the first diverged sample's time; None: finite run
 
     @property
     def size(self) -> str:
@@ -164,6 +179,8 @@ def frame_samples(t: ArrayLike, fps: float, t_start=None, t_end=None) -> np.ndar
     t = np.asarray(t, np.float64)
     lo = t[0] if t_start is None else max(float(t_start), t[0])
     hi = t[-1] if t_end is None else min(float(t_end), t[-1])
+    if hi < lo <= hi + 1e-6 * max(1.0, abs(hi)):
+        lo = hi  # a float32 run may log the last sample a rounding before the start asked for
     if not hi >= lo:
         raise InputError(
             f"the window [{t_start}, {t_end}] s holds no sample of the run [{t[0]:g}, {t[-1]:g}] s"
@@ -177,10 +194,45 @@ def frame_samples(t: ArrayLike, fps: float, t_start=None, t_end=None) -> np.ndar
     return np.where(times - t[left] <= t[right] - times, left, right)
 
 
+def log_times(sc: Scenario) -> np.ndarray:
+    """The times (S,) s at which a run of `sc` logs its samples (`Trajectory.t`, exact): sample
+    k is the state at step k * log_every, t = k * log_every * dt."""
+    n = sc.n_steps // sc.log_every
+    return np.arange(n) * (sc.log_every * sc.dt)
+
+
+def check_window(
+    sc: Scenario,
+    t_start: float | None = None,
+    t_end: float | None = None,
+    start_option: str = "t_start",
+    end_option: str = "t_end",
+) -> None:
+    """`InputError` naming the option (`start_option`, `end_option`: how the caller calls
+    t_start and t_end) unless the frames' window [t_start, t_end] s holds a logged sample of a
+    run of `sc` (`log_times`); checked from the scenario alone, before it is simulated."""
+    t = log_times(sc)
+    # 1e-6 relative: the float32 rounding of a logged time (frame_samples allows the same)
+    if t_start is not None and not t_start <= t[-1] + 1e-6 * max(1.0, t[-1]):
+        raise InputError(
+            f"{start_option} {t_start:g} s: after the run's last sample, at {t[-1]:g} s "
+            f"(timing.duration {sc.duration:g} s, a sample every {sc.log_every * sc.dt:g} s)"
+        )
+    if t_end is not None and not t_end >= (0.0 if t_start is None else t_start):
+        raise InputError(f"{end_option} {t_end:g} s: before {start_option} ({t_start or 0:g} s)")
+
+
+def as_numpy(traj: Trajectory) -> Trajectory:
+    """`traj` with each array as a NumPy array, converted once (a frame then reads only its own
+    sample; a JAX array would be indexed on the device, frame by frame)."""
+    return traj._replace(**{name: np.asarray(v) for name, v in traj._asdict().items()})
+
+
 def marks_at(traj: Trajectory, i: int, contact: bool) -> Marks:
-    """The `Marks` of logged sample `i` of `traj` (a `Trajectory` of one run)."""
+    """The `Marks` of logged sample `i` of `traj` (a `Trajectory` of one run; NumPy arrays, see
+    `as_numpy`, else each field is indexed where it lives)."""
     return Marks(
-        t=float(np.asarray(traj.t)[i]),
+        t=float(traj.t[i]),
         p_rcm=np.asarray(traj.p_rcm[i], np.float64),
         trocar_ref=np.asarray(traj.trocar_ref[i], np.float64),
         trocar_true=np.asarray(traj.trocar_true[i], np.float64),
@@ -201,16 +253,42 @@ def _has_contact(sc: Scenario) -> bool:
 # the OpenGL context
 
 
-def gl_backend(backend: str | None = None) -> str:
-    """The OpenGL backend to render with: `backend`, else `MUJOCO_GL`, else 'egl'."""
-    name = (backend or os.environ.get("MUJOCO_GL") or "egl").lower().strip()
-    if name not in BACKENDS:
-        given = f"backend {name!r}" if backend else f"MUJOCO_GL={name!r}"
-        raise RenderError(
-            f"{given}: not an offscreen OpenGL backend of MuJoCo; expected one of "
-            f"{', '.join(BACKENDS)} (egl for headless)"
-        )
-    return name
+def gl_backend(backend: str | None = None, system: str | None = None) -> str:
+    """The OpenGL backend to render with (one of `BACKENDS`): `backend`, else `MUJOCO_GL`, read
+    as MuJoCo reads it on `system` (default: this one, `platform.system()`).
+
+    Unset or empty: 'egl' (headless; MuJoCo's own default is glfw, which needs a display).
+    MuJoCo's other names of its glfw context ('enable', 'enabled', 'on', 'true', '1'; 'glx' on
+    Linux, 'wgl' on Windows) give 'glfw'. The rest raise `RenderError`: values that switch
+    MuJoCo's rendering off ('off', '0', ...), macOS's CGL (rcm_jax does not build it), values
+    MuJoCo refuses; the message lists the values MuJoCo accepts on `system` and what each
+    gives here."""
+    system = platform.system() if system is None else system
+    raw = os.environ.get("MUJOCO_GL", "") if backend is None else backend
+    name = str(raw).lower().strip()
+    if not name:
+        return "egl"
+    if name in BACKENDS:
+        return name
+    native = GL_PLATFORM_VALUES.get(system, ())
+    glfw_names = () if system == "Darwin" else (*GL_DEFAULT_ALIASES, *native)
+    if name in glfw_names:
+        return "glfw"  # MuJoCo's choice for them (it imports mujoco.glfw)
+    if name in GL_DISABLED:
+        why = "switches MuJoCo's rendering off"
+    elif name in (*GL_DEFAULT_ALIASES, *native):
+        why = "chooses macOS's CGL context, which rcm_jax does not build"
+    else:
+        why = f"not a value MuJoCo accepts on {system}"
+    accepted = (*GL_DEFAULT_ALIASES, "glfw", *native, *GL_DISABLED)
+    glfw_also = [v for v in glfw_names if v not in BACKENDS]
+    also = f", also named {', '.join(glfw_also)}" if glfw_also else ""
+    given = f"backend {name!r}" if backend is not None else f"MUJOCO_GL={name!r}"
+    raise RenderError(
+        f"{given}: {why}. MuJoCo accepts MUJOCO_GL = {', '.join(accepted)} or unset on "
+        f"{system}; rcm_jax renders with egl (unset: the default) or osmesa, headless on Linux, "
+        f"or glfw (needs a display{also})"
+    )
 
 
 def _context_class(backend: str):
@@ -291,8 +369,11 @@ def default_camera(model: mujoco.MjModel, trocar_world: ArrayLike) -> Camera:
 class SceneRenderer:
     """Frames of the arm with the loop's markers; a context manager (frees the GL context).
 
-    `SceneRenderer(width, height, camera, trocar_world=...)`, then `frame(q, marks)` ->
-    (height, width, 3) uint8 RGB."""
+    `SceneRenderer(width, height, camera, trocar_world=..., mjcf=...)`, then `frame(q, marks)`
+    -> (height, width, 3) uint8 RGB. The arm drawn is the MJCF text `mjcf` (the simulated arm
+    of the run, `rcm_jax.loop.sim.simulated_arm(params).mjcf`), or the packaged model when it is
+    None (the thesis table's arm). The GL context is created here: a machine that cannot render
+    raises `RenderError` from the constructor."""
 
     def __init__(
         self,
@@ -302,12 +383,14 @@ class SceneRenderer:
         trocar_world: ArrayLike = (0.5, 0.5, 0.0),
         backend: str | None = None,
         caption: bool = True,
+        mjcf: str | None = None,
     ):
+        import mujoco
+
         from rcm_jax.loop.mjcf import load_model
 
-        model = load_model()
+        model = load_model() if mjcf is None else mujoco.MjModel.from_xml_string(mjcf)
         self.renderer, self.backend = open_renderer(model, width, height, backend)
-        import mujoco
 
         self._mj = mujoco
         self.model, self.data = model, mujoco.MjData(model)
@@ -552,6 +635,7 @@ def render_trajectory(
     t_end: float | None = None,
     backend: str | None = None,
     caption: bool = True,
+    mjcf: str | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> RenderReport:
     """Render the closed-loop run `traj` (a `Trajectory` of one run, samples (S,)) of scenario
@@ -559,25 +643,40 @@ def render_trajectory(
 
     Frames at `fps` (1/s) over [t_start, t_end] s (default: the whole run), each the logged
     sample nearest its time; width x height pixels (even for MP4); `camera` (default
-    `default_camera`); `backend` the OpenGL backend (default MUJOCO_GL, else egl);
-    `progress(fraction)` after each frame. Raises `InputError` for bad options (before
-    anything is rendered) and `RenderError` when no GL context or video writer is available.
+    `default_camera`); `backend` the OpenGL backend (default MUJOCO_GL, else egl); `mjcf` the
+    MJCF text of the simulated arm (`rcm_jax.loop.sim.simulated_arm(params).mjcf`; None: the
+    packaged model, the thesis table's arm); `progress(fraction)` after each frame. Raises
+    `InputError` for bad options (before anything is rendered) and `RenderError` when no GL
+    context or video writer is available.
     """
     path = check_video_path(path)
     check_frame_options(width, height, fps, path.suffix.lower())
-    contact = _has_contact(sc)
-    q = np.asarray(traj.q, np.float64)
-    if q.ndim != 2:
-        raise InputError(f"render: expected the trajectory of one run, q of shape {q.shape}")
-    idx = frame_samples(traj.t, fps, t_start, t_end)
+    _has_contact(sc)
+    traj = _one_run(traj)
+    frame_samples(traj.t, fps, t_start, t_end)
     t0 = time.perf_counter()
     with SceneRenderer(
-        width, height, camera, np.asarray(sc.trocar_world), backend, caption
-    ) as scene_renderer:
-        frames = (scene_renderer.frame(q[i], marks_at(traj, i, contact)) for i in idx)
-        n = write_video(frames, path, fps, len(idx), progress)
-        name = scene_renderer.backend
+        width, height, camera, np.asarray(sc.trocar_world), backend, caption, mjcf=mjcf
+    ) as scene:
+        return _render_run(scene, traj, sc, path, fps, t_start, t_end, progress, t0)
+
+
+def _one_run(traj: Trajectory) -> Trajectory:
+    traj = as_numpy(traj)
+    if traj.q.ndim != 2:
+        raise InputError(f"render: expected the trajectory of one run, q of shape {traj.q.shape}")
+    return traj
+
+
+def _render_run(scene, traj, sc, path, fps, t_start, t_end, progress, t0) -> RenderReport:
+    """Render `traj` (NumPy, one run) with the open `scene` (a `SceneRenderer`) to `path`."""
+    contact = _has_contact(sc)
+    idx = frame_samples(traj.t, fps, t_start, t_end)
+    q = np.asarray(traj.q, np.float64)
+    frames = (scene.frame(q[i], marks_at(traj, i, contact)) for i in idx)
+    n = write_video(frames, path, fps, len(idx), progress)
     t = np.asarray(traj.t, np.float64)
+    diverged = np.asarray(traj.diverged, bool)
     return RenderReport(
         path,
         n,
@@ -586,10 +685,11 @@ def render_trajectory(
         float(t[idx[-1]]),
         time.perf_counter() - t0,
         path.stat().st_size,
-        int(width),
-        int(height),
+        scene.width,
+        scene.height,
         float(fps),
-        name,
+        scene.backend,
+        float(t[np.argmax(diverged)]) if diverged.any() else None,
     )
 
 
@@ -626,26 +726,40 @@ def render_scenario(
     path: str | Path,
     *,
     params: ArmParams | None = None,
+    fps: float = DEFAULT_FPS,
+    width: int = DEFAULT_SIZE[0],
+    height: int = DEFAULT_SIZE[1],
+    camera: Camera | None = None,
+    t_start: float | None = None,
+    t_end: float | None = None,
+    backend: str | None = None,
+    caption: bool = True,
     progress: Callable[[float], None] | None = None,
-    **options,
 ) -> RenderReport:
     """Simulate `scenario` (a `Scenario`, or the path of a scenario TOML file) with
-    `rcm_jax.loop.sim.simulate` and render it to `path` (see `render_trajectory`, which takes
-    `options`; they are checked before the simulation). `params`: the nominal model (default:
-    the thesis table). `progress(fraction)` follows the rendering; the simulation reports to
-    the sink of `rcm_jax.loop.progress`, if one is installed."""
-    import jax
+    `rcm_jax.loop.sim.simulate(scenario, params)` and render it to `path`, drawing the
+    simulated arm of `params` (default: the thesis table; see `render_trajectory` for the
+    other arguments).
 
-    from rcm_jax.loop.sim import simulate
+    Everything that can fail is found before the simulation: the options, the frames' window
+    against the scenario's duration (`check_window`), and the OpenGL context (created first;
+    for an arm other than the table, after `simulated_arm` fits its inertias, ~10 s once).
+    `progress(fraction)` follows the rendering; the simulation reports to the sink of
+    `rcm_jax.loop.progress`, if one is installed."""
+    from rcm_jax.loop.sim import simulate, simulated_arm
 
     if isinstance(scenario, str | os.PathLike):
         scenario = load_render_scenario(scenario)
     path = check_video_path(path)
-    check_frame_options(
-        options.get("width", DEFAULT_SIZE[0]),
-        options.get("height", DEFAULT_SIZE[1]),
-        options.get("fps", DEFAULT_FPS),
-        path.suffix.lower(),
-    )
-    traj = jax.tree_util.tree_map(np.asarray, simulate(scenario, params, progress=True))
-    return render_trajectory(traj, scenario, path, progress=progress, **options)
+    check_frame_options(width, height, fps, path.suffix.lower())
+    _has_contact(scenario)
+    check_window(scenario, t_start, t_end)
+    mjcf = None  # the packaged model: the thesis table's arm
+    if params is not None:
+        mjcf = simulated_arm(params, "model", caller="render_scenario").mjcf
+    with SceneRenderer(  # the GL context, or a RenderError, before the simulation
+        width, height, camera, np.asarray(scenario.trocar_world), backend, caption, mjcf=mjcf
+    ) as scene:
+        traj = _one_run(simulate(scenario, params, progress=True))
+        t0 = time.perf_counter()
+        return _render_run(scene, traj, scenario, path, fps, t_start, t_end, progress, t0)

@@ -83,8 +83,9 @@ class Scenario:
     the external-torque compensation.
     Static: dt s, n_substeps, duration s, log_every, reaction ('off'|'threshold'|'admittance'),
     velocity ('true'|'difference'), rcm_feedback ('reference'|'measured': the chain the RCM law
-    reads), compensation ('none'|'residual'|'force'), options (ControlOptions), backend
-    ('model'|'mjx').
+    reads), compensation ('none'|'residual'|'force'), residual_filter_hz (Hz; 0: off, else the
+    corner of the first-order low-pass on the observer's residual before the force estimate and
+    the compensation read it), options (ControlOptions), backend ('model'|'mjx').
     The scenario-file key behind each attribute: `rcm_jax.loop.schema.FIELDS`.
 
     A pytree: the traced attributes are its leaves (under `simulate_batch`, each with a leading
@@ -126,6 +127,7 @@ class Scenario:
     reaction: str = _STATIC["reaction"]
     velocity: str = _STATIC["velocity"]
     rcm_feedback: str = _STATIC["rcm_feedback"]
+    residual_filter_hz: float = _STATIC["residual_filter_hz"]
     compensation: str = _STATIC["compensation"]
     options: ControlOptions = _STATIC["options"]
     backend: str = _STATIC["backend"]

@@ -180,7 +180,7 @@ FIELDS: tuple[Field, ...] = (
           to="options.weight_lambda", static=True),
     Field("control", "feedback", "str", (), "reference", "", "RCM law on",
           ("reference", "measured"), to="rcm_feedback", static=True),
-    Field("control", "windup", "float", (), 0.05, "rad", "reference-arm gap limit", "pos",
+    Field("control", "windup", "float", (), 0.5, "rad", "reference-arm gap limit", "pos",
           to="windup", high=10.0),
     # torque: the computed-torque joint controller
     Field("torque", "K_P", "float", (7,), [2500.0] * 7, "1/s^2", "K_P", "nonneg", to="K_P"),
@@ -188,9 +188,11 @@ FIELDS: tuple[Field, ...] = (
     Field("torque", "compensation", "str", (), "none", "", "external-torque compensation",
           ("none", "residual", "force"), to="compensation", static=True),
     Field("torque", "K_comp", "float", (), 1.0, "-", "compensation gain", "nonneg",
-          to="K_comp", high=2.0),
+          to="K_comp", high=10.0),
     # observer: the momentum observer's gains (eq. 4.10)
     Field("observer", "K_0", "float", (7,), _T["K_0"], "1/s", "K_0", "pos", to="K_0"),
+    Field("observer", "filter_hz", "float", (), 0.0, "Hz", "residual low-pass", "nonneg",
+          to="residual_filter_hz", static=True, high=1e4),
     # timing: the program's step, length and logging stride; metrics start at settle_time
     Field("timing", "dt", "float", (), 1e-3, "s", "time step", "pos", to="dt", static=True,
           high=0.1, low=1e-7),
@@ -241,6 +243,7 @@ FIELDS: tuple[Field, ...] = (
           to="noise_std", high=1.0),
     Field("sensing", "velocity", "str", (), "true", "", "velocity estimate",
           ("true", "difference"), to="velocity", static=True),
+
     Field("sensing", "seed", "int", (), 0, "-", "noise seed", "nonneg", to="seed",
           dtype="uint32", high=2**32 - 1),
     # mismatch: the simulated arm against the controller's model

@@ -16,10 +16,14 @@ reads the measured joints and q_d integrates its command, so q_d - q becomes the
 action that holds the RCM point under a constant force (the error decays with the outer loop's
 K_RCM, which must stay well below the joint servo's sqrt(K_P) = 50 rad/s; the encoder noise
 enters the command through K_RCM); `control.windup` bounds q_d - q (no wind-up when the arm is
-held). The compensation (`compensation_torque`) cancels the estimated external torque within
-the observer's bandwidth K_0, so a force barely deflects the arm in the first place; the two
-act together. Reaction ("admittance") moves the trocar reference with the estimate, and with
-"measured" the RCM point follows the moved reference on the real arm.
+held; a limit below the deflection a force needs caps the holding torque at about B K_P windup,
+and the arm then yields to the force). The compensation (`compensation_torque`) cancels the
+estimated external torque within the observer's bandwidth K_0, so a force barely deflects the
+arm in the first place; the two act together. Reaction ("admittance") moves the trocar
+reference with the estimate, and with "measured" the RCM point follows the moved reference on
+the real arm. `observer.filter_hz` low-passes the residual that the reported estimate and the
+compensation read (encoder noise with velocities by differences); the reaction always reads
+the unfiltered one.
 
 Each configuration's kinematics is computed once per step (`rcm_jax.core.kinematics.kinematics`):
 the reference chain q_d (read by the RCM law), the measurement q_meas (one forward-mode pass gives
@@ -30,6 +34,7 @@ substep and the log row).
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -63,7 +68,9 @@ class LoopState(NamedTuple):
     q: (7,) rad, qd: (7,) rad/s, the simulated arm. q_d: (7,) rad, the reference from the RCM
     law; lam: () fraction, its lambda; x_comp: (8,) rad and fraction, the compensation of the
     compensated sum of [q_d; lam]. observer: `ObserverState`. trocar_ref: (3,) m, the reference
-    that reaction moves. q_meas_prev: (7,) rad, for velocity by differences. key: the PRNG key
+    that reaction moves. q_meas_prev: (7,) rad, for velocity by differences. r_f: (7,) N*m,
+    the residual that the force estimate and the compensation read (low-passed with
+    `residual_filter_hz`, else the observer's residual). key: the PRNG key
     of the encoder noise. t: () s, = k dt. k: () int32 control steps taken (t from it: summing
     dt drifts in float32). diverged: () bool.
     """
@@ -76,6 +83,7 @@ class LoopState(NamedTuple):
     observer: ObserverState
     trocar_ref: jax.Array
     q_meas_prev: jax.Array
+    r_f: jax.Array
     key: jax.Array
     t: jax.Array
     k: jax.Array
@@ -184,6 +192,7 @@ def init_state(models: Models, sc: Scenario) -> LoopState:
         observer=observer_init(models.nominal, q0, zeros),
         trocar_ref=sc.trocar_world,
         q_meas_prev=q0,
+        r_f=zeros,
         key=jax.random.PRNGKey(sc.seed),
         t=jnp.zeros((), q0.dtype),
         k=jnp.zeros((), jnp.int32),
@@ -193,7 +202,8 @@ def init_state(models: Models, sc: Scenario) -> LoopState:
 
 def compensation_torque(sc: Scenario, kin: Kinematics, s: LoopState) -> jax.Array:
     """(7,) N*m, the external joint torque that the joint controller cancels
-    (`tau -= K_comp * this`), from the observer's residual of the previous period:
+    (`tau -= K_comp * this`), from the residual of the previous period that the force estimate
+    reads (`LoopState.r_f`: the observer's r, low-passed when `observer.filter_hz` > 0):
 
     - 'residual': r itself, every external joint torque the observer sees. With an exact model
       r follows tau_ext through K_0 / (s + K_0) whatever the controller commands (the observer
@@ -207,10 +217,10 @@ def compensation_torque(sc: Scenario, kin: Kinematics, s: LoopState) -> jax.Arra
       are not such a force are not fed back.
     """
     if sc.compensation == "residual":
-        return s.observer.r
+        return s.r_f
     jac = tool_jacobians(kin)
     J_c = jac.J6 + s.lam * (jac.J7 - jac.J6)
-    return J_c.T @ force_from_residual(J_c, s.observer.r)
+    return J_c.T @ force_from_residual(J_c, s.r_f)
 
 
 def control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopState, Trajectory]:
@@ -260,27 +270,39 @@ def control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopState,
     q, qd = PHYSICS[sc.backend](models, sc, s.q, s.qd, tau, f_world, p_local, kin=kin_true)
     # --- observer on this period's measurement and torque, and force estimate
     obs = observer_update(nominal, sc.K_0, s.observer, q_meas, qd_meas, tau, dt, n=n, mass=meas)
+    if sc.residual_filter_hz > 0:
+        # the residual through a first-order low-pass (corner residual_filter_hz) for the
+        # reported estimate and the compensation: with velocities by differences r carries
+        # K_0 B (encoder noise / dt), white; a constant force's estimate stays unbiased, a
+        # varying one lags by a further 1 / (2 pi f_c)
+        alpha = 1.0 - math.exp(-2.0 * math.pi * sc.residual_filter_hz * dt)
+        r_f = s.r_f + alpha * (obs.r - s.r_f)
+    else:
+        r_f = obs.r
     jac = tool_jacobians(meas.kin)
     J_c = jac.J6 + s.lam * (jac.J7 - jac.J6)  # (3, 7), eq. 3.6 linear part
-    f_hat_b = force_from_residual(J_c, obs.r)
+    f_hat_b = force_from_residual(J_c, r_f)
     R_wb = nominal.T_world_base[:3, :3]
     f_hat = R_wb @ f_hat_b  # eq. 5.7
     frames = meas.kin.frames
     p_rcm_b = rcm_point(jac.p6, jac.p7, s.lam)
     J_w = point_jacobian(frames, 7, p_rcm_b)  # 6-D: force and moment about the RCM point
     J_w = J_w.at[:3].set(J_c)
-    wrench_b = force_from_residual(J_w, obs.r)
+    wrench_b = force_from_residual(J_w, r_f)
     wrench = jnp.concatenate([R_wb @ wrench_b[:3], R_wb @ wrench_b[3:]])
     f_hat_sensor = frames[7][:3, :3].T @ f_hat_b  # eq. 4.9 (force part at the flange sensor)
     # --- reaction: move the trocar reference (x, y) with the estimated world force
     xy = jnp.array([1.0, 1.0, 0.0], f_hat.dtype)
+    # the reaction reads the unfiltered estimate: a low-pass inside this loop (0.5 Hz against a
+    # 0.25 Hz incision) made the admittance oscillate, contact force 28 N RMS instead of 0.06 N
+    f_react = f_hat if sc.residual_filter_hz == 0 else R_wb @ force_from_residual(J_c, obs.r)
     if sc.reaction == "threshold":
         # thesis code: a fixed step per control cycle of its simulator (reaction_period)
         tick = jnp.floor((t + dt) / sc.reaction_period) > jnp.floor(t / sc.reaction_period)
-        move = sc.reaction_step * jnp.sign(f_hat) * (jnp.abs(f_hat) > sc.reaction_threshold)
+        move = sc.reaction_step * jnp.sign(f_react) * (jnp.abs(f_react) > sc.reaction_threshold)
         trocar_ref = s.trocar_ref + xy * jnp.where(tick, move, 0.0)
     elif sc.reaction == "admittance":
-        trocar_ref = s.trocar_ref + dt * sc.K_react * xy * f_hat
+        trocar_ref = s.trocar_ref + dt * sc.K_react * xy * f_react
     else:
         trocar_ref = s.trocar_ref
     # --- bookkeeping and divergence (a diverged member keeps NaN in its own row only)
@@ -298,6 +320,7 @@ def control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopState,
         observer=obs,
         trocar_ref=trocar_ref,
         q_meas_prev=q_meas,
+        r_f=r_f,
         key=key,
         t=(s.k + 1).astype(t.dtype) * dt,
         k=s.k + 1,

@@ -42,8 +42,13 @@ _SET_SCHEMA = {
     "mass_error": ("float", (), 0.05, "nonneg", 0.99),
     "coulomb_max_Nm": ("float", (), 0.2, "nonneg", None),
     "incision_motion_m": ("float", (2,), [0.0, 0.005], "nonneg", None),
+    # [0, 0]: the scenario's contact.motion_hz; else a uniform draw per member
+    "motion_hz": ("float", (2,), [0.0, 0.0], "nonneg", None),
+    # 0: every member has noise_std; else noise_std is drawn uniform in [0, noise_max] rad
+    "noise_max": ("float", (), 0.0, "nonneg", 1.0),
 }
-_RANGES = ("frequency_hz", "amplitude_N", "incision_motion_m")  # [low, high] of a uniform draw
+# [low, high] of a uniform draw
+_RANGES = ("frequency_hz", "amplitude_N", "incision_motion_m", "motion_hz")
 _KINDS = ("constant", "square", "sine", "heartbeat", "breathing_heartbeat")
 
 
@@ -220,5 +225,10 @@ def scenario_set(cfg: TuneConfig, n: int, seed: int):
         if over["contact"]["stiffness"] > 0:
             amp = float(rng.uniform(*s["incision_motion_m"]))
             over["contact"] = dict(over["contact"], motion_amp=[amp * u[0], amp * u[1], 0.0])
+        # drawn only when set, after the other draws: a file without them draws as before
+        if s["motion_hz"][1] > 0 and over["contact"]["stiffness"] > 0:
+            over["contact"]["motion_hz"] = float(rng.uniform(*s["motion_hz"]))
+        if s["noise_max"] > 0:
+            over["sensing"]["noise_std"] = float(rng.uniform(0.0, s["noise_max"]))
         members.append(make_scenario(over, source=f"set member {i}"))
     return sim.stack(members)

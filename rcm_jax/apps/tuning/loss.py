@@ -25,7 +25,7 @@ from rcm_jax.core.params import ArmParams
 from rcm_jax.loop import sim
 from rcm_jax.loop.scenario import Scenario
 
-TUNABLE = ("K_rcm", "K_t", "K_0", "K_react", "K_lambda", "K_range")
+TUNABLE = ("K_rcm", "K_t", "K_0", "K_react", "K_lambda", "K_range", "K_comp")
 # search box of the random-search baseline, and of valid initial values: (low, high)
 SEARCH_BOX = {
     "K_rcm": (0.1, 20.0),  # 1/s
@@ -34,6 +34,7 @@ SEARCH_BOX = {
     "K_react": (1e-4, 0.1),  # m/(N*s)
     "K_lambda": (0.05, 5.0),
     "K_range": (0.01, 20.0),
+    "K_comp": (0.05, 1.5),  # the external-torque compensation's gain (torque.K_comp)
 }
 
 
@@ -108,7 +109,8 @@ def init(sc: Scenario, names: tuple[str, ...]) -> dict[str, jax.Array]:
     """Unconstrained parameters theta for the gains of `sc` (one unbatched scenario).
 
     names: from `TUNABLE`. Returns {name: theta} of the gain's shape: log of K_rcm, K_t (3,)
-    1/s, K_lambda, K_range () 1/s and K_react () m/(N*s); logit(K_0 dt) (7,) for K_0.
+    1/s, K_lambda, K_range () 1/s, K_react () m/(N*s) and K_comp (); logit(K_0 dt) (7,) for
+    K_0.
     """
     unknown = [n for n in names if n not in TUNABLE]
     if unknown:
@@ -121,6 +123,8 @@ def init(sc: Scenario, names: tuple[str, ...]) -> dict[str, jax.Array]:
             theta[n] = logit(jnp.clip(sc.K_0 * sc.dt, 1e-6, 1 - 1e-6))
         elif n in ("K_rcm", "K_t", "K_lambda", "K_range"):
             theta[n] = jnp.log(jnp.maximum(getattr(sc.gains, n), 1e-6))
+        elif n == "K_comp":
+            theta[n] = jnp.log(jnp.maximum(sc.K_comp, 1e-6))
         else:
             theta[n] = jnp.log(jnp.maximum(sc.K_react, 1e-6))
     return theta
@@ -130,7 +134,7 @@ def gains_of(theta: dict[str, ArrayLike], dt: float) -> dict[str, jax.Array]:
     """Physical gains from theta (see `init`); dt: () s, the scenario's control period.
 
     Returns {name: gain}: K_rcm, K_t (3,) 1/s; K_lambda, K_range () 1/s; K_0 (7,) 1/s;
-    K_react () m/(N*s).
+    K_react () m/(N*s); K_comp ().
     """
     out = {}
     for n, v in theta.items():
@@ -147,8 +151,9 @@ def apply_gains(theta: dict[str, ArrayLike], sc: Scenario) -> Scenario:
     for n, v in g.items():
         if n == "K_0":
             changes["K_0"] = jnp.broadcast_to(v, sc.K_0.shape).astype(sc.K_0.dtype)
-        elif n == "K_react":
-            changes["K_react"] = jnp.broadcast_to(v, sc.K_react.shape).astype(sc.K_react.dtype)
+        elif n in ("K_react", "K_comp"):
+            old = getattr(sc, n)
+            changes[n] = jnp.broadcast_to(v, old.shape).astype(old.dtype)
         else:
             old = getattr(gains, n)
             gains = dataclasses.replace(

@@ -22,12 +22,14 @@ from rcm_jax.loop.metrics import batch_metrics
 def gains_fragment(theta: dict, dt: float) -> str:
     """The tuned gains as a scenario TOML fragment (accepted by `rcm-jax simulate`)."""
     g = {k: np.asarray(v).tolist() for k, v in gains_of(theta, dt).items()}
-    sections = {"control": {}, "observer": {}, "reaction": {}}
+    sections = {"control": {}, "torque": {}, "observer": {}, "reaction": {}}
     for k, v in g.items():
         if k == "K_0":
             sections["observer"]["K_0"] = v
         elif k == "K_react":
             sections["reaction"]["K_react"] = v
+        elif k == "K_comp":
+            sections["torque"]["K_comp"] = v
         else:
             sections["control"][k] = v
     lines = ["# tuned by `rcm-jax tune`; merge into a scenario file"]

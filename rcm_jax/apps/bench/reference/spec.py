@@ -76,6 +76,11 @@ UNSUPPORTED = {
         traced={"mass_scale": 1.0, "com_scale": 1.0, "inertia_scale": 1.0}
     ),
     "unmodelled friction": Unsupported(traced={"joint_damping": 0.0, "coulomb": 0.0}),
+    "RCM law on the measured arm": Unsupported(
+        static={"rcm_feedback": "reference"}, inert=("windup",)
+    ),
+    "external-torque compensation": Unsupported(static={"compensation": "none"}, inert=("K_comp",)),
+    "residual low-pass": Unsupported(static={"residual_filter_hz": 0.0}),
 }
 
 # Traced leaves that do not enter the closed loop (the metrics' window)

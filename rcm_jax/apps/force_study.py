@@ -1,0 +1,444 @@
+"""The RCM under tool-tissue force: the thesis's loop against the loops that hold it.
+
+`rcm-jax force-study` (`run_study`) runs, for each row of `ROWS` (a gain set and a loop
+structure: where the RCM law reads its joints, `control.feedback`, and which estimated external
+torque the joint controller cancels, `torque.compensation`), one batch of scenarios at the
+converged pose `Q_CONV` and writes `results/rcm_under_force/`:
+
+- `study.csv` / `study.md`: per row, the RCM error per newton of a constant 5 N force along world
+  x, y and z (mean over the last 4 s) and 1 s after its onset; RCM error max and RMS under
+  breathing (2 N, 0.25 Hz) plus heartbeat (0.5 N, 1.2 Hz); the force-estimation error of the
+  constant force, without noise and with 1e-5 rad encoder noise and velocities by differences;
+  the trocar-contact force RMS (incision moving 5 mm at 0.25 Hz, 300 N/m) without and with the
+  admittance reaction, and the RCM point's largest distance from the moving incision; the joint
+  torque RMS; whether any member diverged. Then the issue's targets, each marked met or MISSED,
+  a stability scan of the reaction loop over K_RCM, K_0 and K_react, and a check of the tuned
+  row on the `mjx` backend;
+- `fig_constant.png`, `fig_breathing.png`, `fig_contact.png`: the traces behind the table.
+
+All runs are float32 on the `model` backend (as the CLI runs), 8 s at 1 kHz, with the thesis
+table as the controller's model and its consistent twin as the simulated arm (no mismatch). The
+tuned row reads the gains `rcm-jax tune sweeps/tune_force.toml` wrote (`tuned_gains.toml`).
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rcm_jax.core.params import Q_CONV, lwr4plus
+from rcm_jax.loop import sim
+from rcm_jax.loop.scenario import make_scenario, merge_config
+
+DURATION = 8.0  # s of every run
+T_ON = 0.5  # s, onset of the constant and periodic forces
+STEADY = 4.0  # s: steady-state windows start here
+SETTLE = 2.0  # s: the periodic and contact windows start here
+FORCE_N = 5.0  # N, the constant force
+NOISE = 1e-5  # rad, encoder noise of the estimation runs
+DEFAULT_TUNED = Path("results/rcm_under_force/tuning/tuned_gains.toml")
+
+STRUCTURES = {  # name -> scenario overrides of the loop's structure
+    "thesis loop": {},
+    "RCM on the arm": {"control": {"feedback": "measured"}},
+    "residual comp.": {"torque": {"compensation": "residual"}},
+    "force comp.": {"torque": {"compensation": "force"}},
+    "arm + residual": {"control": {"feedback": "measured"}, "torque": {"compensation": "residual"}},
+    "arm + force": {"control": {"feedback": "measured"}, "torque": {"compensation": "force"}},
+    "arm + residual, filtered": {
+        "control": {"feedback": "measured"},
+        "torque": {"compensation": "residual"},
+        "observer": {"filter_hz": 0.5},
+    },
+}
+GAINS = {  # name -> scenario overrides of the gains (K_react: of the reaction runs)
+    "thesis": {"reaction": {"K_react": 0.02}},
+    "fast": {
+        "control": {"K_rcm": [20.0] * 3, "K_t": [20.0] * 3},
+        "observer": {"K_0": [50.0] * 7},
+        "reaction": {"K_react": 0.1},
+    },
+}
+ROWS = (
+    ("thesis", "thesis loop"),
+    ("thesis", "arm + residual"),
+    *(("fast", s) for s in STRUCTURES),
+    ("tuned", "arm + residual"),
+    ("tuned", "arm + residual, filtered"),
+)
+SCAN = {"K_rcm": (5.0, 20.0), "K_0": (10.0, 50.0), "K_react": (0.05, 0.1, 0.2)}
+
+
+def _merge(*docs: dict) -> dict:
+    out: dict = {}
+    for d in docs:
+        out = merge_config(out, d)
+    return out
+
+
+def base_doc() -> dict:
+    return {
+        "task": {"q0": list(Q_CONV)},
+        "timing": {"duration": DURATION, "log_every": 10, "settle_time": SETTLE},
+        "reaction": {"mode": "admittance"},
+    }
+
+
+def family(row_doc: dict) -> dict[str, dict]:
+    """The scenarios of one row (one compiled program: equal static fields): name -> document.
+    K_react stays as the row sets it only in the reaction run; elsewhere it is 0 (no reaction)."""
+    k_react = row_doc.get("reaction", {}).get("K_react", 0.0)
+    no_react = {"reaction": {"K_react": 0.0}}
+    out = {}
+    for axis, d in zip("xyz", np.eye(3), strict=True):
+        force = {"kind": "constant", "amplitude": FORCE_N, "t_on": T_ON, "direction": d.tolist()}
+        out[f"constant {axis}"] = _merge(row_doc, no_react, {"force": force})
+    bh = {"kind": "breathing_heartbeat", "amplitude": 2.0, "frequency": 0.25}
+    bh |= {"amplitude2": 0.5, "frequency2": 1.2, "t_on": T_ON}
+    out["breathing"] = _merge(row_doc, no_react, {"force": bh})
+    contact = {"stiffness": 300.0, "damping": 5.0, "motion_amp": [0.005, 0.0, 0.0]}
+    contact |= {"motion_hz": 0.25}
+    out["contact off"] = _merge(row_doc, no_react, {"contact": contact})
+    out["contact on"] = _merge(row_doc, {"reaction": {"K_react": k_react}}, {"contact": contact})
+    return out
+
+
+def noisy_family(row_doc: dict) -> dict[str, dict]:
+    """Constant forces of 1, 3, 5 N along x with encoder noise and velocities by differences."""
+    out = {}
+    for i, f in enumerate((1.0, 3.0, 5.0)):
+        force = {"kind": "constant", "amplitude": f, "t_on": T_ON, "direction": [1.0, 0.0, 0.0]}
+        sensing = {"noise_std": NOISE, "velocity": "difference", "seed": i}
+        out[f"noisy {f:g} N"] = _merge(
+            row_doc, {"reaction": {"K_react": 0.0}}, {"force": force}, {"sensing": sensing}
+        )
+    return out
+
+
+def _run(docs: dict[str, dict], backend: str = "model") -> dict[str, dict[str, np.ndarray]]:
+    names = list(docs)
+    batch = sim.stack(
+        [make_scenario(_merge(docs[n], {"sim": {"backend": backend}}), source=n) for n in names]
+    )
+    traj = sim.simulate_batch(batch)
+    arrays = {k: np.asarray(v, np.float64) for k, v in traj._asdict().items()}
+    return {n: {k: v[i] for k, v in arrays.items()} for i, n in enumerate(names)}
+
+
+def _est_rel(tr: dict, amplitude: float) -> float:
+    """RMS |f_hat - f_ext| over t >= STEADY, relative to `amplitude` (the scatter included)."""
+    w = tr["t"] >= STEADY
+    err = np.linalg.norm(tr["f_hat"][w] - tr["f_ext"][w], axis=1)
+    return float(np.sqrt(np.mean(err**2)) / amplitude)
+
+
+def _est_bias(tr: dict, amplitude: float) -> float:
+    """|mean f_hat - mean f_ext| over t >= STEADY, relative to `amplitude` (the scatter
+    averaged out: what an estimate averaged over those 4 s would be off by)."""
+    w = tr["t"] >= STEADY
+    return float(np.linalg.norm(np.mean(tr["f_hat"][w] - tr["f_ext"][w], axis=0)) / amplitude)
+
+
+def row_metrics(runs: dict, noisy: dict, q_min, q_max) -> dict[str, float]:
+    """The study's numbers of one row (mm, N, %, N*m)."""
+    out: dict[str, float] = {}
+    after = []
+    for axis in "xyz":
+        tr = runs[f"constant {axis}"]
+        t, e = tr["t"], tr["e_rcm"]
+        out[f"rcm_per_N_{axis}_mm"] = float(np.mean(e[t >= STEADY])) * 1e3 / FORCE_N
+        after.append(float(np.max(e[t >= T_ON + 1.0])) * 1e3)
+    out["rcm_after_1s_max_mm"] = max(after)
+    bh = runs["breathing"]
+    w = bh["t"] >= SETTLE
+    out["breathing_rcm_max_mm"] = float(np.max(bh["e_rcm"][w])) * 1e3
+    out["breathing_rcm_rms_mm"] = float(np.sqrt(np.mean(bh["e_rcm"][w] ** 2))) * 1e3
+    out["torque_rms_Nm"] = float(np.sqrt(np.mean(bh["tau_cmd"][w] ** 2)))
+    out["estimate_error_pct"] = 100 * _est_rel(runs["constant x"], FORCE_N)
+    out["estimate_error_noise_pct"] = 100 * max(
+        _est_rel(tr, float(name.split()[1])) for name, tr in noisy.items()
+    )
+    out["estimate_bias_noise_pct"] = 100 * max(
+        _est_bias(tr, float(name.split()[1])) for name, tr in noisy.items()
+    )
+    for mode in ("off", "on"):
+        tr = runs[f"contact {mode}"]
+        w = tr["t"] >= SETTLE
+        out[f"contact_rms_{mode}_N"] = float(np.sqrt(np.mean(np.sum(tr["f_ext"][w] ** 2, axis=1))))
+    out["contact_reduction_pct"] = 100 * (1 - out["contact_rms_on_N"] / out["contact_rms_off_N"])
+    on = runs["contact on"]
+    w = on["t"] >= SETTLE
+    out["incision_error_max_mm"] = float(
+        np.max(np.linalg.norm(on["p_rcm"][w] - on["trocar_true"][w], axis=1)) * 1e3
+    )
+    members = [*runs.values(), *noisy.values()]
+    bad = [
+        bool(np.any(tr["diverged"]))
+        or not np.all(np.isfinite(tr["q"]))
+        or float(np.max(np.abs(tr["qd"]))) > 100.0
+        or float(np.max(tr["e_rcm"])) > 0.5
+        for tr in members
+    ]
+    out["diverged"] = float(any(bad))
+    return out
+
+
+TARGETS = (  # (text, metric, bound, better): the issue's targets
+    (
+        "constant 5 N, any direction: RCM error 1 s after onset <= 0.5 mm",
+        "rcm_after_1s_max_mm",
+        0.5,
+        "<=",
+    ),
+    ("breathing 2 N + heartbeat 0.5 N: RCM error max <= 1 mm", "breathing_rcm_max_mm", 1.0, "<="),
+    (
+        "trocar contact: reaction lowers the contact-force RMS by >= 80 %",
+        "contact_reduction_pct",
+        80.0,
+        ">=",
+    ),
+    (
+        "trocar contact with reaction: RCM error against the moving incision <= 1 mm",
+        "incision_error_max_mm",
+        1.0,
+        "<=",
+    ),
+    ("constant force estimate error <= 0.5 % without noise", "estimate_error_pct", 0.5, "<="),
+)
+
+
+def _met(value: float, bound: float, sense: str) -> bool:
+    return value <= bound if sense == "<=" else value >= bound
+
+
+def row_doc(gains: str, structure: str, tuned: dict | None) -> dict:
+    g = tuned if gains == "tuned" else GAINS[gains]
+    return _merge(base_doc(), g or {}, STRUCTURES[structure])
+
+
+def stability_scan() -> list[dict]:
+    """Contact with reaction, "arm + residual", over SCAN (one batch): diverged or not."""
+    docs, keys = {}, []
+    for k_rcm in SCAN["K_rcm"]:
+        for k0 in SCAN["K_0"]:
+            for kr in SCAN["K_react"]:
+                g = {
+                    "control": {"K_rcm": [k_rcm] * 3, "K_t": [k_rcm] * 3},
+                    "observer": {"K_0": [k0] * 7},
+                    "reaction": {"K_react": kr},
+                }
+                doc = family(row_doc("thesis", "arm + residual", None))["contact on"]
+                name = f"K_rcm {k_rcm:g}, K_0 {k0:g}, K_react {kr:g}"
+                docs[name] = _merge(doc, g)
+                keys.append((name, k_rcm, k0, kr))
+    runs = _run(docs)
+    out = []
+    for name, k_rcm, k0, kr in keys:
+        tr = runs[name]
+        w = tr["t"] >= SETTLE
+        bad = (
+            bool(np.any(tr["diverged"]))
+            or not np.all(np.isfinite(tr["q"]))
+            or float(np.nanmax(tr["e_rcm"])) > 0.5
+        )
+        f_rms = float(np.sqrt(np.mean(np.sum(tr["f_ext"][w] ** 2, axis=1)))) if not bad else np.nan
+        out.append(dict(K_rcm=k_rcm, K_0=k0, K_react=kr, diverged=bad, contact_rms_N=f_rms))
+    return out
+
+
+def mjx_check(doc: dict) -> dict[str, float]:
+    """The tuned row's breathing and contact-with-reaction runs (2 s) on both backends."""
+    short = {"timing": {"duration": 2.0, "settle_time": 1.0}}
+    fam = family(doc)
+    docs = {n: _merge(fam[n], short) for n in ("breathing", "contact on")}
+    model, mjx = _run(docs, "model"), _run(docs, "mjx")
+    out = {}
+    for n in docs:
+        out[f"{n}: max |q_model - q_mjx| (rad)"] = float(
+            np.max(np.abs(model[n]["q"] - mjx[n]["q"]))
+        )
+        out[f"{n}: max |e_rcm model - mjx| (mm)"] = 1e3 * float(
+            np.max(np.abs(model[n]["e_rcm"] - mjx[n]["e_rcm"]))
+        )
+    return out
+
+
+def _figures(out: Path, traces: dict) -> None:
+    import matplotlib.pyplot as plt
+
+    from rcm_jax.apps.plots.common import save_figure
+
+    for key, title, fname in (
+        (
+            "constant x",
+            f"constant {FORCE_N:g} N along world x from t = {T_ON} s",
+            "fig_constant.png",
+        ),
+        ("breathing", "breathing 2 N (0.25 Hz) + heartbeat 0.5 N (1.2 Hz)", "fig_breathing.png"),
+    ):
+        fig, ax = plt.subplots(figsize=(8, 4))
+        for label, runs in traces.items():
+            tr = runs[key]
+            ax.semilogy(tr["t"], np.maximum(tr["e_rcm"] * 1e3, 1e-5), label=label, lw=1)
+        ax.axhline(0.5 if key == "constant x" else 1.0, color="k", ls="--", lw=0.8, label="target")
+        ax.set(xlabel="t (s)", ylabel="RCM error (mm)", title=title)
+        ax.legend(fontsize=6, ncol=2)
+        save_figure(fig, out / fname)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for label, runs in traces.items():
+        for mode, ls in (("off", ":"), ("on", "-")):
+            tr = runs[f"contact {mode}"]
+            ax.plot(
+                tr["t"],
+                np.linalg.norm(tr["f_ext"], axis=1),
+                ls=ls,
+                lw=1,
+                label=f"{label}, reaction {mode}",
+            )
+    ax.set(
+        xlabel="t (s)",
+        ylabel="contact force (N)",
+        title="incision moving 5 mm at 0.25 Hz, 300 N/m; admittance reaction off / on",
+    )
+    ax.legend(fontsize=6, ncol=2)
+    save_figure(fig, out / "fig_contact.png")
+
+
+def run_study(out: Path, tuned_path: Path | None = DEFAULT_TUNED, log=print) -> Path:
+    """Run every row, write the CSV, the markdown report and the figures; returns the report."""
+    from rcm_jax.apps.files import atomic_write
+    from rcm_jax.loop.inputs import read_toml
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tuned = None
+    if tuned_path is not None and Path(tuned_path).is_file():
+        tuned, _ = read_toml(tuned_path, f"tuned gains {tuned_path}")
+    p = lwr4plus()
+    rows, traces = [], {}
+    t0 = time.perf_counter()
+    for gains, structure in ROWS:
+        if gains == "tuned" and tuned is None:
+            log(f"force-study: no tuned gains at {tuned_path}; the tuned row is left out")
+            continue
+        doc = row_doc(gains, structure, tuned)
+        runs = _run(family(doc))
+        noisy = _run(noisy_family(doc))
+        m = row_metrics(runs, noisy, p.q_min, p.q_max)
+        label = f"{gains} gains, {structure}"
+        rows.append({"row": label, **m})
+        traces[label] = runs
+        log(
+            f"force-study: {label}: RCM {m['rcm_after_1s_max_mm']:.3g} mm after 1 s, "
+            f"breathing max {m['breathing_rcm_max_mm']:.3g} mm, reaction lowers the contact "
+            f"force by {m['contact_reduction_pct']:.0f} %  ({time.perf_counter() - t0:.0f} s)"
+        )
+    scan = stability_scan()
+    check = mjx_check(row_doc("tuned" if tuned else "fast", "arm + residual", tuned))
+    wall = time.perf_counter() - t0
+    fields = list(rows[0])
+    with open(out / "study.csv.tmp", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    (out / "study.csv.tmp").replace(out / "study.csv")
+    _figures(
+        out,
+        {
+            k: v
+            for k, v in traces.items()
+            if k.split(",")[1].strip()
+            in ("thesis loop", "RCM on the arm", "residual comp.", "arm + residual")
+        },
+    )
+    text = _report(rows, scan, check, tuned_path if tuned else None, wall)
+    atomic_write(out / "study.md", text)
+    return out / "study.md"
+
+
+def _report(rows, scan, check, tuned_path, wall) -> str:
+    cols = [
+        ("row", "row", "{}"),
+        ("rcm_per_N_x_mm", "RCM mm/N x", "{:.3g}"),
+        ("rcm_per_N_y_mm", "y", "{:.3g}"),
+        ("rcm_per_N_z_mm", "z", "{:.3g}"),
+        ("rcm_after_1s_max_mm", "RCM 1 s after 5 N (mm)", "{:.3g}"),
+        ("breathing_rcm_max_mm", "breathing RCM max (mm)", "{:.3g}"),
+        ("breathing_rcm_rms_mm", "RMS (mm)", "{:.3g}"),
+        ("estimate_error_pct", "estimate err. (%)", "{:.3g}"),
+        ("estimate_error_noise_pct", "with noise (%)", "{:.3g}"),
+        ("estimate_bias_noise_pct", "its bias (%)", "{:.3g}"),
+        ("contact_rms_off_N", "contact RMS off (N)", "{:.3g}"),
+        ("contact_rms_on_N", "on (N)", "{:.3g}"),
+        ("contact_reduction_pct", "reduction (%)", "{:.0f}"),
+        ("incision_error_max_mm", "RCM-incision max (mm)", "{:.3g}"),
+        ("torque_rms_Nm", "torque RMS (N m)", "{:.3g}"),
+        ("diverged", "diverged", "{:.0f}"),
+    ]
+    lines = [
+        "# RCM under tool-tissue force",
+        "",
+        "`rcm-jax force-study` (float32, `model` backend, converged pose, 8 s at 1 kHz; "
+        f"{wall:.0f} s on this machine). Rows: a gain set and the loop's structure "
+        "(`control.feedback`, `torque.compensation`). Gains: thesis = the thesis's K_RCM, K_t, "
+        "K_0 (reaction K_react 0.02 m/(N s)); fast = K_RCM = K_t = 20 /s, K_0 = 50 /s, K_react "
+        "0.1 m/(N s); tuned = `rcm-jax tune sweeps/tune_force.toml`"
+        + (f" (`{tuned_path}`)." if tuned_path else " (not run)."),
+        "",
+        "RCM error per newton: mean over t >= 4 s of a constant 5 N along world x, y, z, over "
+        "5 N. Breathing: 2 N at 0.25 Hz plus heartbeat 0.5 N at 1.2 Hz along x, t >= 2 s. "
+        "Estimate error: RMS |f_hat - f| over t >= 4 s relative to the force, without noise "
+        "(constant 5 N along x) and with 1e-5 rad encoder noise and velocities by differences "
+        "(worst of 1, 3, 5 N); its bias: the same window's mean estimate against the force "
+        "(the scatter averaged out). Contact: incision moving 5 mm along x at 0.25 Hz, 300 N/m, "
+        "5 N s/m, t >= 2 s, admittance reaction off (K_react = 0) and on.",
+        "",
+        "| " + " | ".join(c[1] for c in cols) + " |",
+        "|" + "---|" * len(cols),
+    ]
+    for r in rows:
+        lines.append("| " + " | ".join(fmt.format(r[k]) for k, _, fmt in cols) + " |")
+    lines += ["", "## Targets", ""]
+    for text, key, bound, sense in TARGETS:
+        ok = [r["row"] for r in rows if _met(r[key], bound, sense) and not r["diverged"]]
+        best = min(rows, key=lambda r: r[key] if sense == "<=" else -r[key])
+        lines.append(
+            f"- {text}: {'met' if ok else 'MISSED'} by {len(ok)} of {len(rows)} rows"
+            + (f" (e.g. {ok[0]})" if ok else "")
+            + f"; best {best[key]:.3g} ({best['row']})."
+        )
+    noise = min(r["estimate_error_noise_pct"] for r in rows)
+    lines.append(
+        f"- Force estimate with 1e-5 rad encoder noise and differenced velocities: best "
+        f"{noise:.3g} % ("
+        + ", ".join(
+            f"{r['row']}: {r['estimate_error_noise_pct']:.3g} %"
+            for r in rows
+            if "filtered" in r["row"]
+        )
+        + "; `observer.filter_hz` = 0.5 low-passes the residual that the estimate and the "
+        "compensation read; the reaction reads the unfiltered one). The scatter is the noise: "
+        f"the bias is at most {max(r['estimate_bias_noise_pct'] for r in rows):.3g} %."
+    )
+    stable = [r for r in rows if not r["diverged"]]
+    lines.append(f"- Nothing diverges: {len(stable)} of {len(rows)} rows ran without divergence.")
+    lines += [
+        "",
+        "## Stability of the reaction loop (contact with reaction, arm + residual)",
+        "",
+        "| K_RCM (1/s) | K_0 (1/s) | K_react (m/(N s)) | diverged | contact RMS (N) |",
+        "|---|---|---|---|---|",
+    ]
+    for s in scan:
+        lines.append(
+            f"| {s['K_rcm']:g} | {s['K_0']:g} | {s['K_react']:g} | "
+            f"{'yes' if s['diverged'] else 'no'} | {s['contact_rms_N']:.3g} |"
+        )
+    lines += ["", "## The same loop on MuJoCo MJX (2 s, float32)", ""]
+    for k, v in check.items():
+        lines.append(f"- {k}: {v:.3g}")
+    return "\n".join(lines) + "\n"
