@@ -1,11 +1,11 @@
 """The committed result stores were computed by the code in this checkout.
 
 A sweep store (`results/<name>/meta.json`) and a tuning checkpoint (`results/*/checkpoint.npz`,
-`results/*/*/checkpoint.npz`) record the digest of rcm_jax's numeric layers and of their application's package
-(`rcm_jax.apps.provenance.code_digest`). Rerunning
-their command refuses a store of other code, so a stale committed store would both misstate
-where its numbers came from and break the README's commands. After an edit to a numerical
-module, rerun the stores (the README names each command).
+`results/*/*/checkpoint.npz`) record the digest of rcm_jax's numeric layers and of their
+application's package (`rcm_jax.apps.provenance.code_digest`). Rerunning their command refuses
+a store of other code, so a stale committed store would both misstate where its numbers came
+from and break the README's commands. After an edit to a numerical module, rerun the stores
+(the README names each command).
 """
 
 from __future__ import annotations
