@@ -25,11 +25,12 @@ from __future__ import annotations
 
 import csv
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from rcm_jax.core.params import Q_CONV, lwr4plus
+from rcm_jax.core.params import Q_CONV
 from rcm_jax.loop import sim
 from rcm_jax.loop.scenario import make_scenario, merge_config
 
@@ -70,6 +71,7 @@ ROWS = (
     ("tuned", "arm + residual, filtered"),
 )
 SCAN = {"K_rcm": (5.0, 20.0), "K_0": (10.0, 50.0), "K_react": (0.05, 0.1, 0.2)}
+FIGURE_STRUCTURES = ("thesis loop", "RCM on the arm", "residual comp.", "arm + residual")
 
 
 def _merge(*docs: dict) -> dict:
@@ -80,6 +82,7 @@ def _merge(*docs: dict) -> dict:
 
 
 def base_doc() -> dict:
+    """The document every row starts from: the converged pose, DURATION s, admittance on."""
     return {
         "task": {"q0": list(Q_CONV)},
         "timing": {"duration": DURATION, "log_every": 10, "settle_time": SETTLE},
@@ -142,15 +145,18 @@ def _est_bias(tr: dict, amplitude: float) -> float:
     return float(np.linalg.norm(np.mean(tr["f_hat"][w] - tr["f_ext"][w], axis=0)) / amplitude)
 
 
-def row_metrics(runs: dict, noisy: dict, q_min, q_max) -> dict[str, float]:
-    """The study's numbers of one row (mm, N, %, N*m)."""
+def row_metrics(runs: dict, noisy: dict) -> dict[str, float]:
+    """The study's numbers of one row (mm, N, %, N*m), from `family`'s runs and
+    `noisy_family`'s (name -> {Trajectory field: NumPy array (S, ...)}); `diverged` is 1.0 or
+    0.0. A window that holds no sample gives NaN."""
     out: dict[str, float] = {}
     after = []
     for axis in "xyz":
         tr = runs[f"constant {axis}"]
         t, e = tr["t"], tr["e_rcm"]
         out[f"rcm_per_N_{axis}_mm"] = float(np.mean(e[t >= STEADY])) * 1e3 / FORCE_N
-        after.append(float(np.max(e[t >= T_ON + 1.0])) * 1e3)
+        late = e[t >= T_ON + 1.0]
+        after.append(float(np.max(late)) * 1e3 if late.size else float("nan"))
     out["rcm_after_1s_max_mm"] = max(after)
     bh = runs["breathing"]
     w = bh["t"] >= SETTLE
@@ -168,7 +174,10 @@ def row_metrics(runs: dict, noisy: dict, q_min, q_max) -> dict[str, float]:
         tr = runs[f"contact {mode}"]
         w = tr["t"] >= SETTLE
         out[f"contact_rms_{mode}_N"] = float(np.sqrt(np.mean(np.sum(tr["f_ext"][w] ** 2, axis=1))))
-    out["contact_reduction_pct"] = 100 * (1 - out["contact_rms_on_N"] / out["contact_rms_off_N"])
+    off = out["contact_rms_off_N"]
+    out["contact_reduction_pct"] = (
+        100 * (1 - out["contact_rms_on_N"] / off) if off > 0 else float("nan")
+    )
     on = runs["contact on"]
     w = on["t"] >= SETTLE
     out["incision_error_max_mm"] = float(
@@ -215,6 +224,8 @@ def _met(value: float, bound: float, sense: str) -> bool:
 
 
 def row_doc(gains: str, structure: str, tuned: dict | None) -> dict:
+    """One row's scenario document: `base_doc`, the gain set `gains` (a name of GAINS, or
+    "tuned": the `tuned` fragment), the loop structure `structure` (a name of STRUCTURES)."""
     g = tuned if gains == "tuned" else GAINS[gains]
     return _merge(base_doc(), g or {}, STRUCTURES[structure])
 
@@ -307,7 +318,9 @@ def _figures(out: Path, traces: dict) -> None:
     save_figure(fig, out / "fig_contact.png")
 
 
-def run_study(out: Path, tuned_path: Path | None = DEFAULT_TUNED, log=print) -> Path:
+def run_study(
+    out: Path, tuned_path: Path | None = DEFAULT_TUNED, log: Callable[[str], None] = print
+) -> Path:
     """Run every row, write the CSV, the markdown report and the figures; returns the report."""
     from rcm_jax.apps.files import atomic_write
     from rcm_jax.loop.inputs import read_toml
@@ -317,27 +330,34 @@ def run_study(out: Path, tuned_path: Path | None = DEFAULT_TUNED, log=print) -> 
     tuned = None
     if tuned_path is not None and Path(tuned_path).is_file():
         tuned, _ = read_toml(tuned_path, f"tuned gains {tuned_path}")
-    p = lwr4plus()
-    rows, traces = [], {}
+    rows, traces, skipped = [], {}, False
     t0 = time.perf_counter()
     for gains, structure in ROWS:
         if gains == "tuned" and tuned is None:
-            log(f"force-study: no tuned gains at {tuned_path}; the tuned row is left out")
+            if not skipped:
+                where = "given (--tuned none)" if tuned_path is None else f"at {tuned_path}"
+                n = sum(g == "tuned" for g, _ in ROWS)
+                what = "the tuned row is" if n == 1 else f"the {n} tuned rows are"
+                log(f"force-study: no tuned gains {where}; {what} left out")
+            skipped = True
             continue
         doc = row_doc(gains, structure, tuned)
         runs = _run(family(doc))
         noisy = _run(noisy_family(doc))
-        m = row_metrics(runs, noisy, p.q_min, p.q_max)
+        m = row_metrics(runs, noisy)
         label = f"{gains} gains, {structure}"
         rows.append({"row": label, **m})
-        traces[label] = runs
+        if structure in FIGURE_STRUCTURES:
+            traces[label] = runs
         log(
             f"force-study: {label}: RCM {m['rcm_after_1s_max_mm']:.3g} mm after 1 s, "
             f"breathing max {m['breathing_rcm_max_mm']:.3g} mm, reaction lowers the contact "
             f"force by {m['contact_reduction_pct']:.0f} %  ({time.perf_counter() - t0:.0f} s)"
         )
+    if not rows:
+        raise ValueError("force-study: no row to run (ROWS holds only tuned rows and no gains)")
     scan = stability_scan()
-    check = mjx_check(row_doc("tuned" if tuned else "fast", "arm + residual", tuned))
+    check = mjx_check(row_doc("tuned" if tuned is not None else "fast", "arm + residual", tuned))
     wall = time.perf_counter() - t0
     fields = list(rows[0])
     with open(out / "study.csv.tmp", "w", newline="") as fh:
@@ -346,21 +366,17 @@ def run_study(out: Path, tuned_path: Path | None = DEFAULT_TUNED, log=print) -> 
         for r in rows:
             w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
     (out / "study.csv.tmp").replace(out / "study.csv")
-    _figures(
-        out,
-        {
-            k: v
-            for k, v in traces.items()
-            if k.split(",")[1].strip()
-            in ("thesis loop", "RCM on the arm", "residual comp.", "arm + residual")
-        },
-    )
-    text = _report(rows, scan, check, tuned_path if tuned else None, wall)
+    _figures(out, traces)
+    text = _report(rows, scan, check, tuned_path if tuned is not None else None, wall)
     atomic_write(out / "study.md", text)
     return out / "study.md"
 
 
-def _report(rows, scan, check, tuned_path, wall) -> str:
+def _report(
+    rows: list[dict], scan: list[dict], check: dict, tuned_path: Path | None, wall: float
+) -> str:
+    """The markdown report: the table of `rows`, the targets, the stability scan, the MJX
+    check; `wall` s the study's run time."""
     cols = [
         ("row", "row", "{}"),
         ("rcm_per_N_x_mm", "RCM mm/N x", "{:.3g}"),
@@ -382,20 +398,23 @@ def _report(rows, scan, check, tuned_path, wall) -> str:
     lines = [
         "# RCM under tool-tissue force",
         "",
-        "`rcm-jax force-study` (float32, `model` backend, converged pose, 8 s at 1 kHz; "
+        f"`rcm-jax force-study` (float32, `model` backend, converged pose, {DURATION:g} s at "
+        "1 kHz; "
         f"{wall:.0f} s on this machine). Rows: a gain set and the loop's structure "
         "(`control.feedback`, `torque.compensation`). Gains: thesis = the thesis's K_RCM, K_t, "
         "K_0 (reaction K_react 0.02 m/(N s)); fast = K_RCM = K_t = 20 /s, K_0 = 50 /s, K_react "
         "0.1 m/(N s); tuned = `rcm-jax tune sweeps/tune_force.toml`"
         + (f" (`{tuned_path}`)." if tuned_path else " (not run)."),
         "",
-        "RCM error per newton: mean over t >= 4 s of a constant 5 N along world x, y, z, over "
-        "5 N. Breathing: 2 N at 0.25 Hz plus heartbeat 0.5 N at 1.2 Hz along x, t >= 2 s. "
-        "Estimate error: RMS |f_hat - f| over t >= 4 s relative to the force, without noise "
-        "(constant 5 N along x) and with 1e-5 rad encoder noise and velocities by differences "
-        "(worst of 1, 3, 5 N); its bias: the same window's mean estimate against the force "
-        "(the scatter averaged out). Contact: incision moving 5 mm along x at 0.25 Hz, 300 N/m, "
-        "5 N s/m, t >= 2 s, admittance reaction off (K_react = 0) and on.",
+        f"RCM error per newton: mean over t >= {STEADY:g} s of a constant {FORCE_N:g} N along "
+        f"world x, y, z (from t = {T_ON:g} s), over {FORCE_N:g} N. Breathing: 2 N at 0.25 Hz "
+        f"plus heartbeat 0.5 N at 1.2 Hz along x, t >= {SETTLE:g} s. Estimate error: RMS "
+        f"|f_hat - f| over t >= {STEADY:g} s relative to the force, without noise (constant "
+        f"{FORCE_N:g} N along x) and with {NOISE:g} rad encoder noise and velocities by "
+        "differences (worst of 1, 3, 5 N); its bias: the same window's mean estimate against "
+        "the force (the scatter averaged out). Contact: incision moving 5 mm along x at "
+        f"0.25 Hz, 300 N/m, 5 N s/m, t >= {SETTLE:g} s, admittance reaction off (K_react = 0) "
+        "and on. A row counts as meeting a target only if none of its runs diverged.",
         "",
         "| " + " | ".join(c[1] for c in cols) + " |",
         "|" + "---|" * len(cols),
@@ -405,24 +424,34 @@ def _report(rows, scan, check, tuned_path, wall) -> str:
     lines += ["", "## Targets", ""]
     for text, key, bound, sense in TARGETS:
         ok = [r["row"] for r in rows if _met(r[key], bound, sense) and not r["diverged"]]
-        best = min(rows, key=lambda r: r[key] if sense == "<=" else -r[key])
+        sound = [r for r in rows if not r["diverged"] and np.isfinite(r[key])]
+        best = (
+            f"; best {b[key]:.3g} ({b['row']})"
+            if (b := min(sound, key=lambda r: r[key] if sense == "<=" else -r[key], default=None))
+            else ""
+        )
         lines.append(
             f"- {text}: {'met' if ok else 'MISSED'} by {len(ok)} of {len(rows)} rows"
             + (f" (e.g. {ok[0]})" if ok else "")
-            + f"; best {best[key]:.3g} ({best['row']})."
+            + best
+            + "."
         )
-    noise = min(r["estimate_error_noise_pct"] for r in rows)
+    sound = [r for r in rows if not r["diverged"]] or rows
+    noise = min(sound, key=lambda r: r["estimate_error_noise_pct"])
+    filtered = [r for r in sound if "filtered" in r["row"]]
     lines.append(
-        f"- Force estimate with 1e-5 rad encoder noise and differenced velocities: best "
-        f"{noise:.3g} % ("
-        + ", ".join(
-            f"{r['row']}: {r['estimate_error_noise_pct']:.3g} %"
-            for r in rows
-            if "filtered" in r["row"]
+        f"- Force estimate with {NOISE:g} rad encoder noise and differenced velocities: best "
+        f"{noise['estimate_error_noise_pct']:.3g} % ({noise['row']})"
+        + (
+            " ("
+            + ", ".join(f"{r['row']}: {r['estimate_error_noise_pct']:.3g} %" for r in filtered)
+            + "; `observer.filter_hz` = 0.5 low-passes the residual that the estimate and the "
+            "compensation read, the reaction reads the unfiltered one)"
+            if filtered
+            else ""
         )
-        + "; `observer.filter_hz` = 0.5 low-passes the residual that the estimate and the "
-        "compensation read; the reaction reads the unfiltered one). The scatter is the noise: "
-        f"the bias is at most {max(r['estimate_bias_noise_pct'] for r in rows):.3g} %."
+        + ". The scatter is the noise: its bias is at most "
+        f"{max(r['estimate_bias_noise_pct'] for r in sound):.3g} %."
     )
     stable = [r for r in rows if not r["diverged"]]
     lines.append(f"- Nothing diverges: {len(stable)} of {len(rows)} rows ran without divergence.")
