@@ -30,7 +30,7 @@ from rcm_jax.loop import sim
 
 EX, EY, EZ = np.eye(3)
 CONSTANT_NAMES = ("constant x", "constant y", "constant z")
-FAMILY_NAMES = (*CONSTANT_NAMES, "breathing", "contact off", "contact on")
+FAMILY_NAMES = (*CONSTANT_NAMES, "breathing", "contact off", "contact on", "contact on, tool force")
 NOISY_NAMES = ("noisy 1 N", "noisy 3 N", "noisy 5 N")
 
 
@@ -81,7 +81,7 @@ def test_the_row_structure_reaches_every_member(fast_row):
 def test_only_contact_on_reacts(gains, k_react):
     doc = fs.row_doc(gains, "arm + residual", None)
     for name, sc in {**_scenarios(fs.family(doc)), **_scenarios(fs.noisy_family(doc))}.items():
-        expected = k_react if name == "contact on" else 0.0
+        expected = k_react if name.startswith("contact on") else 0.0
         assert float(sc.K_react) == pytest.approx(expected, abs=0.0), name
 
 
@@ -153,10 +153,12 @@ def _quiet(**fields) -> dict[str, np.ndarray]:
     tr = dict(
         t=T.copy(),
         e_rcm=np.zeros(n),
+        e_task=np.zeros(n),
         tau_cmd=np.zeros((n, 7)),
         f_hat=np.zeros((n, 3)),
         f_ext=np.zeros((n, 3)),
         p_rcm=np.zeros((n, 3)),
+        trocar_ref=np.zeros((n, 3)),
         trocar_true=np.zeros((n, 3)),
         q=np.zeros((n, 7)),
         qd=np.zeros((n, 7)),
@@ -330,6 +332,7 @@ def test_one_diverged_member_marks_the_row(member, spoil):
 # the columns no target reads keep a quiet row's values (so a new column needs no edit here)
 GOOD = _metrics(*_runs()) | dict(
     rcm_after_1s_max_mm=0.5,
+    rcm_after_1s_worst_mm=0.5,
     breathing_rcm_max_mm=1.0,
     estimate_error_pct=0.5,
     estimate_error_noise_pct=3.0,
@@ -343,6 +346,7 @@ GOOD = _metrics(*_runs()) | dict(
 # A row that misses every target, each just past its bound
 BAD = GOOD | dict(
     rcm_after_1s_max_mm=0.51,
+    rcm_after_1s_worst_mm=0.51,
     breathing_rcm_max_mm=1.01,
     estimate_error_pct=0.51,
     estimate_bias_noise_pct=0.75,

@@ -257,18 +257,22 @@ def test_k_comp_round_trips_through_the_tuner_and_its_fragment():
     sc = rcm_jax.make_scenario({"torque": {"compensation": "residual", "K_comp": 0.7}})
     theta = tune.init(sc, ("K_comp", "K_rcm"))
     np.testing.assert_allclose(tune.gains_of(theta, sc.dt)["K_comp"], 0.7, rtol=1e-12)
-    moved = {"K_comp": jnp.log(1.3), "K_rcm": theta["K_rcm"]}
+    # K_comp = sigmoid(theta) stays inside (0, 1) however far theta moves (above 1 the
+    # compensation makes the tissue contact unstable): logit(0.3) gives 0.3, 40 gives < 1
+    moved = {"K_comp": tune.logit(jnp.asarray(0.3)), "K_rcm": theta["K_rcm"]}
+    far = tune.gains_of({"K_comp": jnp.asarray(40.0), "K_rcm": theta["K_rcm"]}, sc.dt)
+    assert 0.999 < float(far["K_comp"]) <= 1.0
     tuned = tune.apply_gains(moved, sc)
-    np.testing.assert_allclose(tuned.K_comp, 1.3, rtol=1e-12)
+    np.testing.assert_allclose(tuned.K_comp, 0.3, rtol=1e-12)
     assert tuned.K_comp.shape == sc.K_comp.shape and tuned.K_comp.dtype == sc.K_comp.dtype
     np.testing.assert_allclose(tuned.K_0, sc.K_0, rtol=0)  # nothing else moves
     np.testing.assert_allclose(tuned.K_react, sc.K_react, rtol=0)
     doc = tomllib.loads(tune.gains_fragment(moved, sc.dt))
-    assert doc["torque"] == {"K_comp": pytest.approx(1.3, rel=1e-5)}
+    assert doc["torque"] == {"K_comp": pytest.approx(0.3, rel=1e-5)}
     base = {"torque": {"compensation": "residual"}, "control": {"feedback": "measured"}}
     merged = {s: {**base.get(s, {}), **doc.get(s, {})} for s in set(base) | set(doc)}
     parsed = rcm_jax.make_scenario(merged)
-    np.testing.assert_allclose(parsed.K_comp, 1.3, rtol=1e-5)
+    np.testing.assert_allclose(parsed.K_comp, 0.3, rtol=1e-5)
     assert parsed.compensation == "residual" and parsed.rcm_feedback == "measured"
     np.testing.assert_allclose(parsed.gains.K_rcm, sc.gains.K_rcm, rtol=1e-5)
 

@@ -65,6 +65,7 @@ def _changed(f: schema.Field):
         "observer.K_0": [11.0 + i for i in range(7)],
         "sensing.seed": 12345,
         "task.gamma_deg": 45.0,
+        "torque.K_comp": 0.625,  # at most 1
     }
     if f.name in special:
         return special[f.name]

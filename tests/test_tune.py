@@ -197,9 +197,14 @@ def test_mjx_gradient_matches_central_differences(q0):
 
 
 def _all_gains_scenario():
-    """Thesis gains plus nonzero K_react and K_range (a log parametrisation cannot hold 0)."""
+    """Thesis gains plus nonzero K_react and K_range (a log parametrisation cannot hold 0) and
+    K_comp inside (0, 1) (its logit cannot hold 1)."""
     return make_scenario(
-        {"reaction": {"mode": "admittance", "K_react": 0.005}, "control": {"K_range": 0.2}}
+        {
+            "reaction": {"mode": "admittance", "K_react": 0.005},
+            "control": {"K_range": 0.2},
+            "torque": {"K_comp": 0.6},
+        }
     )
 
 

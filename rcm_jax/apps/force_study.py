@@ -11,9 +11,12 @@ converged pose `Q_CONV` and writes `results/rcm_under_force/`:
   constant force, without noise and with 1e-5 rad encoder noise and velocities by differences;
   the trocar-contact force RMS (incision moving 5 mm at 0.25 Hz, 300 N/m) without and with the
   admittance reaction, and the RCM point's largest distance from the moving incision; the joint
-  torque RMS; whether any member diverged. Then the issue's targets, each marked met or MISSED,
-  a stability scan of the reaction loop over K_RCM, K_0 and K_react, and a check of the tuned
-  row on the `mjx` backend;
+  torque RMS and its variation; the same contact with a breathing force on the tool too; whether
+  any run was unstable (diverged or growing). The RCM error of a force in any direction comes
+  from the 3x3 response to the three axes (its largest singular value). Then the issue's
+  targets, each marked met or MISSED, a stability scan of the reaction loop over K_RCM, K_0 and
+  K_react, the residual compensation with model mismatch, and a check of the tuned row on the
+  `mjx` backend (no GPU was at hand for tuning through MJX: `sweeps/tune_force_mjx.toml`);
 - `fig_constant.png`, `fig_breathing.png`, `fig_contact.png`: the traces behind the table.
 
 All runs are float32 on the `model` backend (as the CLI runs), 8 s at 1 kHz, with the thesis
@@ -49,6 +52,11 @@ STRUCTURES = {  # name -> scenario overrides of the loop's structure
     "force comp.": {"torque": {"compensation": "force"}},
     "arm + residual": {"control": {"feedback": "measured"}, "torque": {"compensation": "residual"}},
     "arm + force": {"control": {"feedback": "measured"}, "torque": {"compensation": "force"}},
+    "arm + residual, threshold": {
+        "control": {"feedback": "measured"},
+        "torque": {"compensation": "residual"},
+        "reaction": {"mode": "threshold"},
+    },
     "arm + residual, filtered": {
         "control": {"feedback": "measured"},
         "torque": {"compensation": "residual"},
@@ -70,7 +78,8 @@ ROWS = (
     ("tuned", "arm + residual"),
     ("tuned", "arm + residual, filtered"),
 )
-SCAN = {"K_rcm": (5.0, 20.0), "K_0": (10.0, 50.0), "K_react": (0.05, 0.1, 0.2)}
+SCAN = {"K_rcm": (0.5, 5.0, 20.0, 100.0), "K_0": (10.0, 50.0), "K_react": (0.05, 0.1, 0.2)}
+COMP_SCAN = {"K_comp": (0.5, 1.0), "mass_scale": (0.8, 1.2)}  # with mismatch, fast gains
 FIGURE_STRUCTURES = ("thesis loop", "RCM on the arm", "residual comp.", "arm + residual")
 
 
@@ -105,7 +114,11 @@ def family(row_doc: dict) -> dict[str, dict]:
     contact = {"stiffness": 300.0, "damping": 5.0, "motion_amp": [0.005, 0.0, 0.0]}
     contact |= {"motion_hz": 0.25}
     out["contact off"] = _merge(row_doc, no_react, {"contact": contact})
-    out["contact on"] = _merge(row_doc, {"reaction": {"K_react": k_react}}, {"contact": contact})
+    react = {"reaction": {"K_react": k_react}}
+    out["contact on"] = _merge(row_doc, react, {"contact": contact})
+    # the tool also pushes (breathing 2 N): the admittance reacts to the estimate's sum and
+    # settles where the tissue's force balances the tool's, away from the incision
+    out["contact on, tool force"] = _merge(row_doc, react, {"contact": contact}, {"force": bh})
     return out
 
 
@@ -158,11 +171,29 @@ def row_metrics(runs: dict, noisy: dict) -> dict[str, float]:
         late = e[t >= T_ON + 1.0]
         after.append(float(np.max(late)) * 1e3 if late.size else float("nan"))
     out["rcm_after_1s_max_mm"] = max(after)
+    # any direction: the RCM error is linear in the force, M(t) f with M's columns the
+    # responses to the three axes; the worst direction's error is sigma_max(M(t)) |f|
+    resp = np.stack(
+        [runs[f"constant {a}"]["p_rcm"] - runs[f"constant {a}"]["trocar_ref"] for a in "xyz"],
+        axis=-1,
+    )  # (S, 3, 3) m per FORCE_N
+    t = runs["constant x"]["t"]
+    sigma = np.linalg.svd(resp, compute_uv=False)[:, 0]  # (S,) m for FORCE_N
+    late = sigma[t >= T_ON + 1.0]
+    out["rcm_after_1s_worst_mm"] = float(np.max(late)) * 1e3 if late.size else float("nan")
+    out["rcm_per_N_worst_mm"] = float(np.mean(sigma[t >= STEADY])) * 1e3 / FORCE_N
     bh = runs["breathing"]
     w = bh["t"] >= SETTLE
     out["breathing_rcm_max_mm"] = float(np.max(bh["e_rcm"][w])) * 1e3
     out["breathing_rcm_rms_mm"] = float(np.sqrt(np.mean(bh["e_rcm"][w] ** 2))) * 1e3
+    out["breathing_task_max_mm"] = float(np.max(bh["e_task"][w])) * 1e3
     out["torque_rms_Nm"] = float(np.sqrt(np.mean(bh["tau_cmd"][w] ** 2)))
+    # the torque's variation about its mean (gravity holds most of the RMS), worst of the
+    # breathing run and the noisy runs (where a compensation feeds the noise into the torque)
+    out["torque_variation_Nm"] = max(
+        float(np.sqrt(np.mean((tr["tau_cmd"][ww] - tr["tau_cmd"][ww].mean(axis=0)) ** 2)))
+        for tr, ww in [(bh, w)] + [(n, n["t"] >= STEADY) for n in noisy.values()]
+    )
     out["estimate_error_pct"] = 100 * _est_rel(runs["constant x"], FORCE_N)
     out["estimate_error_noise_pct"] = 100 * max(
         _est_rel(tr, float(name.split()[1])) for name, tr in noisy.items()
@@ -183,22 +214,41 @@ def row_metrics(runs: dict, noisy: dict) -> dict[str, float]:
     out["incision_error_max_mm"] = float(
         np.max(np.linalg.norm(on["p_rcm"][w] - on["trocar_true"][w], axis=1)) * 1e3
     )
+    both = runs["contact on, tool force"]
+    w = both["t"] >= SETTLE
+    out["incision_error_tool_force_mm"] = float(
+        np.max(np.linalg.norm(both["p_rcm"][w] - both["trocar_true"][w], axis=1)) * 1e3
+    )
     members = [*runs.values(), *noisy.values()]
-    bad = [
-        bool(np.any(tr["diverged"]))
-        or not np.all(np.isfinite(tr["q"]))
-        or float(np.max(np.abs(tr["qd"]))) > 100.0
-        or float(np.max(tr["e_rcm"])) > 0.5
-        for tr in members
-    ]
-    out["diverged"] = float(any(bad))
+    out["diverged"] = float(any(unstable(tr) for tr in members))
     return out
+
+
+def unstable(tr: dict) -> bool:
+    """Diverged (the loop's flag, non-finite, joint speed above 100 rad/s, RCM error above
+    0.5 m) or growing: the RCM error's RMS over the last third of the window t >= SETTLE more
+    than 3 times (and 0.1 mm above) its RMS over the first third (for thirds of about 2 s or
+    more; the study's are 2 s)."""
+    if bool(np.any(tr["diverged"])) or not np.all(np.isfinite(tr["q"])):
+        return True
+    if float(np.max(np.abs(tr["qd"]))) > 100.0 or float(np.max(tr["e_rcm"])) > 0.5:
+        return True
+    t, e = tr["t"], tr["e_rcm"]
+    third = (t[-1] - SETTLE) / 3
+    if third < 1.9:  # thirds shorter than about half the 4 s breathing period compare phases
+        return False
+    early = e[(t >= SETTLE) & (t < SETTLE + third)]
+    late = e[t > t[-1] - third]
+    if not early.size or not late.size:
+        return False
+    rms = (float(np.sqrt(np.mean(early**2))), float(np.sqrt(np.mean(late**2))))
+    return rms[1] > 3 * rms[0] and rms[1] > 1e-4
 
 
 TARGETS = (  # (text, metric, bound, better): the issue's targets
     (
-        "constant 5 N, any direction: RCM error 1 s after onset <= 0.5 mm",
-        "rcm_after_1s_max_mm",
+        "constant 5 N, any direction: RCM error 1 s after onset <= 0.5 mm (worst direction)",
+        "rcm_after_1s_worst_mm",
         0.5,
         "<=",
     ),
@@ -250,13 +300,46 @@ def stability_scan() -> list[dict]:
     for name, k_rcm, k0, kr in keys:
         tr = runs[name]
         w = tr["t"] >= SETTLE
-        bad = (
-            bool(np.any(tr["diverged"]))
-            or not np.all(np.isfinite(tr["q"]))
-            or float(np.nanmax(tr["e_rcm"])) > 0.5
-        )
+        bad = unstable(tr)
         f_rms = float(np.sqrt(np.mean(np.sum(tr["f_ext"][w] ** 2, axis=1)))) if not bad else np.nan
         out.append(dict(K_rcm=k_rcm, K_0=k0, K_react=kr, diverged=bad, contact_rms_N=f_rms))
+    return out
+
+
+def compensation_scan() -> list[dict]:
+    """Residual compensation with model mismatch (every link's mass and inertia scaled), fast
+    gains, on the breathing run and the contact run with reaction: unstable or not, RCM error
+    max (mm) and contact RMS (N)."""
+    docs, keys = {}, []
+    for k_comp in COMP_SCAN["K_comp"]:
+        for scale in COMP_SCAN["mass_scale"]:
+            over = {
+                "torque": {"K_comp": k_comp},
+                "mismatch": {"mass_scale": [scale] * 7, "inertia_scale": [scale] * 7},
+            }
+            fam = family(row_doc("fast", "arm + residual", None))
+            for member in ("breathing", "contact on"):
+                name = f"{member}, K_comp {k_comp:g}, mass x{scale:g}"
+                docs[name] = _merge(fam[member], over)
+                keys.append((name, member, k_comp, scale))
+    runs = _run(docs)
+    out = []
+    for name, member, k_comp, scale in keys:
+        tr = runs[name]
+        w = tr["t"] >= SETTLE
+        bad = unstable(tr)
+        out.append(
+            dict(
+                run=member,
+                K_comp=k_comp,
+                mass_scale=scale,
+                unstable=bad,
+                rcm_max_mm=float(np.max(tr["e_rcm"][w])) * 1e3 if not bad else np.nan,
+                force_rms_N=float(np.sqrt(np.mean(np.sum(tr["f_ext"][w] ** 2, axis=1))))
+                if not bad
+                else np.nan,
+            )
+        )
     return out
 
 
@@ -357,6 +440,7 @@ def run_study(
     if not rows:
         raise ValueError("force-study: no row to run (ROWS holds only tuned rows and no gains)")
     scan = stability_scan()
+    comp = compensation_scan()
     check = mjx_check(row_doc("tuned" if tuned is not None else "fast", "arm + residual", tuned))
     wall = time.perf_counter() - t0
     fields = list(rows[0])
@@ -367,13 +451,18 @@ def run_study(
             w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
     (out / "study.csv.tmp").replace(out / "study.csv")
     _figures(out, traces)
-    text = _report(rows, scan, check, tuned_path if tuned is not None else None, wall)
+    text = _report(rows, scan, check, tuned_path if tuned is not None else None, wall, comp)
     atomic_write(out / "study.md", text)
     return out / "study.md"
 
 
 def _report(
-    rows: list[dict], scan: list[dict], check: dict, tuned_path: Path | None, wall: float
+    rows: list[dict],
+    scan: list[dict],
+    check: dict,
+    tuned_path: Path | None,
+    wall: float,
+    comp: list[dict] = (),
 ) -> str:
     """The markdown report: the table of `rows`, the targets, the stability scan, the MJX
     check; `wall` s the study's run time."""
@@ -382,9 +471,12 @@ def _report(
         ("rcm_per_N_x_mm", "RCM mm/N x", "{:.3g}"),
         ("rcm_per_N_y_mm", "y", "{:.3g}"),
         ("rcm_per_N_z_mm", "z", "{:.3g}"),
-        ("rcm_after_1s_max_mm", "RCM 1 s after 5 N (mm)", "{:.3g}"),
+        ("rcm_per_N_worst_mm", "worst dir.", "{:.3g}"),
+        ("rcm_after_1s_max_mm", "RCM 1 s after 5 N, axes (mm)", "{:.3g}"),
+        ("rcm_after_1s_worst_mm", "worst dir. (mm)", "{:.3g}"),
         ("breathing_rcm_max_mm", "breathing RCM max (mm)", "{:.3g}"),
         ("breathing_rcm_rms_mm", "RMS (mm)", "{:.3g}"),
+        ("breathing_task_max_mm", "task err. max (mm)", "{:.3g}"),
         ("estimate_error_pct", "estimate err. (%)", "{:.3g}"),
         ("estimate_error_noise_pct", "with noise (%)", "{:.3g}"),
         ("estimate_bias_noise_pct", "its bias (%)", "{:.3g}"),
@@ -392,8 +484,10 @@ def _report(
         ("contact_rms_on_N", "on (N)", "{:.3g}"),
         ("contact_reduction_pct", "reduction (%)", "{:.0f}"),
         ("incision_error_max_mm", "RCM-incision max (mm)", "{:.3g}"),
+        ("incision_error_tool_force_mm", "with tool force (mm)", "{:.3g}"),
         ("torque_rms_Nm", "torque RMS (N m)", "{:.3g}"),
-        ("diverged", "diverged", "{:.0f}"),
+        ("torque_variation_Nm", "its variation (N m)", "{:.3g}"),
+        ("diverged", "unstable", "{:.0f}"),
     ]
     lines = [
         "# RCM under tool-tissue force",
@@ -414,7 +508,13 @@ def _report(
         "differences (worst of 1, 3, 5 N); its bias: the same window's mean estimate against "
         "the force (the scatter averaged out). Contact: incision moving 5 mm along x at "
         f"0.25 Hz, 300 N/m, 5 N s/m, t >= {SETTLE:g} s, admittance reaction off (K_react = 0) "
-        "and on. A row counts as meeting a target only if none of its runs diverged.",
+        "and on; with tool force: the same with the breathing force on the tool too. Worst "
+        "direction: sigma_max of the 3x3 response to the three axes (the error is linear in "
+        "the force). Task error: |t_d - P6| of the breathing run. Torque variation: RMS of "
+        "tau_cmd about its mean (gravity holds most of the RMS), worst of the breathing and "
+        "the noisy runs. Unstable: a run diverged, or its RCM error's RMS over the last third "
+        "of the window after settling is more than 3 times that of the first third. A row "
+        "counts as meeting a target only if none of its runs is unstable.",
         "",
         "| " + " | ".join(c[1] for c in cols) + " |",
         "|" + "---|" * len(cols),
@@ -466,6 +566,21 @@ def _report(
         lines.append(
             f"| {s['K_rcm']:g} | {s['K_0']:g} | {s['K_react']:g} | "
             f"{'yes' if s['diverged'] else 'no'} | {s['contact_rms_N']:.3g} |"
+        )
+    lines += [
+        "",
+        "## Residual compensation with model mismatch (fast gains, arm + residual)",
+        "",
+        "Every link's mass and inertia scaled in the simulated arm; the controller's model is "
+        "the table.",
+        "",
+        "| run | K_comp | mass, inertia x | unstable | RCM max (mm) | force RMS (N) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in comp:
+        lines.append(
+            f"| {c['run']} | {c['K_comp']:g} | {c['mass_scale']:g} | "
+            f"{'yes' if c['unstable'] else 'no'} | {c['rcm_max_mm']:.3g} | {c['force_rms_N']:.3g} |"
         )
     lines += ["", "## The same loop on MuJoCo MJX (2 s, float32)", ""]
     for k, v in check.items():

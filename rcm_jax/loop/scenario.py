@@ -80,7 +80,8 @@ class Scenario:
     N*m*s/rad and coulomb (7,) N*m unmodelled friction. settle_time () s: metrics start here.
     Holding the RCM under force (`rcm_jax.loop.step`): windup () rad, the largest gap between
     the reference chain and the measured arm when the law runs on the arm; K_comp () the gain of
-    the external-torque compensation.
+    the external-torque compensation, in [0, 1] (above 1 it over-compensates: a negative
+    stiffness against the tissue).
     Static: dt s, n_substeps, duration s, log_every, reaction ('off'|'threshold'|'admittance'),
     velocity ('true'|'difference'), rcm_feedback ('reference'|'measured': the chain the RCM law
     reads), compensation ('none'|'residual'|'force'), residual_filter_hz (Hz; 0: off, else the

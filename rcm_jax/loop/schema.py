@@ -188,7 +188,7 @@ FIELDS: tuple[Field, ...] = (
     Field("torque", "compensation", "str", (), "none", "", "external-torque compensation",
           ("none", "residual", "force"), to="compensation", static=True),
     Field("torque", "K_comp", "float", (), 1.0, "-", "compensation gain", "nonneg",
-          to="K_comp", high=10.0),
+          to="K_comp", high=1.0),
     # observer: the momentum observer's gains (eq. 4.10)
     Field("observer", "K_0", "float", (7,), _T["K_0"], "1/s", "K_0", "pos", to="K_0"),
     Field("observer", "filter_hz", "float", (), 0.0, "Hz", "residual low-pass", "nonneg",
@@ -243,7 +243,6 @@ FIELDS: tuple[Field, ...] = (
           to="noise_std", high=1.0),
     Field("sensing", "velocity", "str", (), "true", "", "velocity estimate",
           ("true", "difference"), to="velocity", static=True),
-
     Field("sensing", "seed", "int", (), 0, "-", "noise seed", "nonneg", to="seed",
           dtype="uint32", high=2**32 - 1),
     # mismatch: the simulated arm against the controller's model

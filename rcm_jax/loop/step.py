@@ -13,17 +13,18 @@ Holding the RCM under force. On the reference chain the law never sees the real 
 f deflects the arm from q_d by the servo's static compliance, `J_c B^-1 J_c^T f / K_P` at the
 RCM point (about 2 mm/N here), and the RCM error stays. With `feedback = "measured"` the law
 reads the measured joints and q_d integrates its command, so q_d - q becomes the integral
-action that holds the RCM point under a constant force (the error decays with the outer loop's
-K_RCM, which must stay well below the joint servo's sqrt(K_P) = 50 rad/s; the encoder noise
-enters the command through K_RCM); `control.windup` bounds q_d - q (no wind-up when the arm is
-held; a limit below the deflection a force needs caps the holding torque at about B K_P windup,
-and the arm then yields to the force). The compensation (`compensation_torque`) cancels the
-estimated external torque within the observer's bandwidth K_0, so a force barely deflects the
-arm in the first place; the two act together. Reaction ("admittance") moves the trocar
-reference with the estimate, and with "measured" the RCM point follows the moved reference on
-the real arm. `observer.filter_hz` low-passes the residual that the reported estimate and the
-compensation read (encoder noise with velocities by differences); the reaction always reads
-the unfiltered one.
+action that holds the RCM point under a constant force; the error decays with the outer loop's
+K_RCM. In continuous time the cascade with the PD servo is stable for any K_RCM (Routh), so
+what limits it is the one-period delay of the discrete loop and the encoder noise, which
+enters the command through K_RCM (`rcm-jax force-study` scans it). `control.windup` bounds
+q_d - q (no wind-up when the arm is held; a limit below the deflection a force needs caps the
+holding torque at about B K_P windup, and the arm then yields to the force). The compensation
+(`compensation_torque`) cancels the estimated external torque within the observer's bandwidth
+K_0, so a force barely deflects the arm in the first place; the two act together. Reaction
+("admittance") moves the trocar reference with the estimate, and with "measured" the RCM point
+follows the moved reference on the real arm. `observer.filter_hz` low-passes the residual of
+the reported estimate (f_hat, the wrench, the sensor-frame force: encoder noise with velocities
+by differences); the compensation and the reaction always read the unfiltered one.
 
 Each configuration's kinematics is computed once per step (`rcm_jax.core.kinematics.kinematics`):
 the reference chain q_d (read by the RCM law), the measurement q_meas (one forward-mode pass gives
@@ -69,8 +70,8 @@ class LoopState(NamedTuple):
     law; lam: () fraction, its lambda; x_comp: (8,) rad and fraction, the compensation of the
     compensated sum of [q_d; lam]. observer: `ObserverState`. trocar_ref: (3,) m, the reference
     that reaction moves. q_meas_prev: (7,) rad, for velocity by differences. r_f: (7,) N*m,
-    the residual that the force estimate and the compensation read (low-passed with
-    `residual_filter_hz`, else the observer's residual). key: the PRNG key
+    the residual of the reported estimate (low-passed with `residual_filter_hz`, else the
+    observer's residual). key: the PRNG key
     of the encoder noise. t: () s, = k dt. k: () int32 control steps taken (t from it: summing
     dt drifts in float32). diverged: () bool.
     """
@@ -98,10 +99,12 @@ class Trajectory(NamedTuple):
     reference. p_rcm: (S, 3) m, RCM point of the simulated arm. trocar_ref: (S, 3) m, the
     reference; trocar_true: (S, 3) m, the true incision point. f_ext: (S, 3) N applied.
     f_hat: (S, 3) N estimated (eq. 5.7). f_hat_sensor: (S, 3) N estimated, sensor frame 7
-    (eq. 4.9). wrench_hat: (S, 6) [N x3, N*m x3] 6-D estimate [f; m about the RCM point].
-    tau_ext: (S, 7) N*m true external joint torque J_c^T f_ext. residual: (S, 7) N*m observer
-    residual r. tau_cmd: (S, 7) N*m commanded joint torque. e_rcm: (S,) m, |trocar_ref - P_rcm|
-    of the simulated arm. e_task: (S,) m, |t_d - P6| of the simulated arm. diverged: (S,) bool.
+    (eq. 4.9). wrench_hat: (S, 6) [N x3, N*m x3] 6-D estimate [f; m about the RCM point]. The
+    three are low-passed when `observer.filter_hz` > 0 (the reaction and the compensation read
+    the unfiltered estimate). tau_ext: (S, 7) N*m true external joint torque J_c^T f_ext.
+    residual: (S, 7) N*m observer residual r (unfiltered). tau_cmd: (S, 7) N*m commanded joint
+    torque. e_rcm: (S,) m, |trocar_ref - P_rcm| of the simulated arm. e_task: (S,) m,
+    |t_d - P6| of the simulated arm. diverged: (S,) bool.
     """
 
     t: jax.Array
@@ -202,25 +205,27 @@ def init_state(models: Models, sc: Scenario) -> LoopState:
 
 def compensation_torque(sc: Scenario, kin: Kinematics, s: LoopState) -> jax.Array:
     """(7,) N*m, the external joint torque that the joint controller cancels
-    (`tau -= K_comp * this`), from the residual of the previous period that the force estimate
-    reads (`LoopState.r_f`: the observer's r, low-passed when `observer.filter_hz` > 0):
+    (`tau -= K_comp * this`), from the observer's residual r of the previous period (never the
+    low-passed one of `observer.filter_hz`, whose lag would enter this loop):
 
     - 'residual': r itself, every external joint torque the observer sees. With an exact model
-      r follows tau_ext through K_0 / (s + K_0) whatever the controller commands (the observer
-      is driven by the commanded torque), so the compensation adds no feedback loop and a
-      constant force is cancelled entirely after the observer's lag. With a model error D (mass
-      mismatch, unmodelled friction) r also holds D, and cancelling it feeds D back: stable while
-      the error stays a fraction of the modelled torque (checked by the study's mismatch runs);
-      encoder noise enters the torque through K_0.
+      and a force that does not depend on the arm, r follows tau_ext through K_0 / (s + K_0)
+      whatever the controller commands (the observer is driven by the commanded torque), so a
+      constant force is cancelled entirely after the observer's lag. A force that depends on the
+      arm's state closes a loop: against tissue of stiffness k the compensation removes up to
+      K_comp of the arm's own stiffness, and K_comp > 1 makes it negative (measured with contact
+      at 300 N/m and no reaction: contact RMS 0.99 N at K_comp = 1, 2.8 N at 2 and 39 N at 4),
+      hence K_comp <= 1. A model error D (mass mismatch, unmodelled friction) is in r too and is
+      fed back (the study's mismatch scan); encoder noise enters the torque through K_0.
     - 'force': J_c^T f_hat with f_hat = pinv(J_c^T) r, the part of r that a force at the RCM
       point explains (at this period's kinematics and the previous lambda): model errors that
       are not such a force are not fed back.
     """
     if sc.compensation == "residual":
-        return s.r_f
+        return s.observer.r
     jac = tool_jacobians(kin)
     J_c = jac.J6 + s.lam * (jac.J7 - jac.J6)
-    return J_c.T @ force_from_residual(J_c, s.r_f)
+    return J_c.T @ force_from_residual(J_c, s.observer.r)
 
 
 def control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopState, Trajectory]:
@@ -272,7 +277,7 @@ def control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopState,
     obs = observer_update(nominal, sc.K_0, s.observer, q_meas, qd_meas, tau, dt, n=n, mass=meas)
     if sc.residual_filter_hz > 0:
         # the residual through a first-order low-pass (corner residual_filter_hz) for the
-        # reported estimate and the compensation: with velocities by differences r carries
+        # reported estimate: with velocities by differences r carries
         # K_0 B (encoder noise / dt), white; a constant force's estimate stays unbiased, a
         # varying one lags by a further 1 / (2 pi f_c)
         alpha = 1.0 - math.exp(-2.0 * math.pi * sc.residual_filter_hz * dt)

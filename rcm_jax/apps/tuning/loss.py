@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 from rcm_jax.core.params import ArmParams
+from rcm_jax.core.profiles import force_at
 from rcm_jax.loop import sim
 from rcm_jax.loop.scenario import Scenario
 
@@ -34,7 +35,7 @@ SEARCH_BOX = {
     "K_react": (1e-4, 0.1),  # m/(N*s)
     "K_lambda": (0.05, 5.0),
     "K_range": (0.01, 20.0),
-    "K_comp": (0.05, 1.5),  # the external-torque compensation's gain (torque.K_comp)
+    "K_comp": (0.05, 0.99),  # the external-torque compensation's gain (torque.K_comp <= 1)
 }
 
 
@@ -75,8 +76,8 @@ class LossTerms(NamedTuple):
     estimation: dimensionless, RMS |f_hat - f_ext| (N) / (force amplitude + contact scale, N),
     t >= settle_time and t >= force onset. rcm: mm, RMS RCM error. task: mm, RMS P6 task error.
     torque: dimensionless, mean (tau / tau_max)^2. joint_limit: dimensionless, mean squared
-    intrusion into a 0.1 rad band at the limits, / (0.1 rad)^2. contact: N, RMS |f_ext| of the
-    trocar contact.
+    intrusion into a 0.1 rad band at the limits, / (0.1 rad)^2. contact: N, RMS of the tissue's
+    force (f_ext less the applied profile) where there is trocar contact.
     """
 
     estimation: jax.Array
@@ -109,8 +110,8 @@ def init(sc: Scenario, names: tuple[str, ...]) -> dict[str, jax.Array]:
     """Unconstrained parameters theta for the gains of `sc` (one unbatched scenario).
 
     names: from `TUNABLE`. Returns {name: theta} of the gain's shape: log of K_rcm, K_t (3,)
-    1/s, K_lambda, K_range () 1/s, K_react () m/(N*s) and K_comp (); logit(K_0 dt) (7,) for
-    K_0.
+    1/s, K_lambda, K_range () 1/s and K_react () m/(N*s); logit(K_0 dt) (7,) for K_0 and
+    logit(K_comp) () for K_comp.
     """
     unknown = [n for n in names if n not in TUNABLE]
     if unknown:
@@ -124,7 +125,7 @@ def init(sc: Scenario, names: tuple[str, ...]) -> dict[str, jax.Array]:
         elif n in ("K_rcm", "K_t", "K_lambda", "K_range"):
             theta[n] = jnp.log(jnp.maximum(getattr(sc.gains, n), 1e-6))
         elif n == "K_comp":
-            theta[n] = jnp.log(jnp.maximum(sc.K_comp, 1e-6))
+            theta[n] = logit(jnp.clip(sc.K_comp, 1e-6, 1 - 1e-6))
         else:
             theta[n] = jnp.log(jnp.maximum(sc.K_react, 1e-6))
     return theta
@@ -138,7 +139,12 @@ def gains_of(theta: dict[str, ArrayLike], dt: float) -> dict[str, jax.Array]:
     """
     out = {}
     for n, v in theta.items():
-        out[n] = jax.nn.sigmoid(v) / dt if n == "K_0" else jnp.exp(v)
+        if n == "K_0":
+            out[n] = jax.nn.sigmoid(v) / dt
+        elif n == "K_comp":  # in (0, 1): above 1 the compensation destabilises the contact
+            out[n] = jax.nn.sigmoid(v)
+        else:
+            out[n] = jnp.exp(v)
     return out
 
 
@@ -178,7 +184,9 @@ def loss_terms(traj: sim.Trajectory, sc: Scenario, params: ArmParams) -> LossTer
         return jnp.sum(x * w) / jnp.maximum(jnp.sum(w), 1.0)
 
     err2 = jnp.sum((traj.f_hat - traj.f_ext) ** 2, axis=-1)
-    f2 = jnp.sum(traj.f_ext**2, axis=-1)
+    # the tissue's force alone: f_ext less the applied profile (which no gain can lower)
+    f_contact = traj.f_ext - jax.vmap(lambda s: force_at(sc.force, s))(t)
+    f2 = jnp.sum(f_contact**2, axis=-1)
     # normaliser fixed by the scenario, not by the gains (with a contact, f_ext depends on them):
     # the profile's amplitude plus the contact's nominal force, stiffness * incision motion
     contact_scale = jnp.where(

@@ -107,7 +107,8 @@ def write_report(
         "non-finite); the random search used the same number of training-set rollouts. "
         "est_rms_rel: RMS |f_hat - f_ext| / (force amplitude + contact stiffness * incision "
         "motion) over t >= settle_time, the same window "
-        "for every gain set.",
+        "for every gain set. contact_rms_N: RMS |f_ext|, the applied profile included; "
+        "term_contact: the tissue's force alone (what the loss weighs).",
         "",
         "| " + " | ".join(keys) + " |",
         "|" + "---|" * len(keys),
