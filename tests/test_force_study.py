@@ -83,6 +83,16 @@ def test_only_contact_on_reacts(gains, k_react):
     for name, sc in {**_scenarios(fs.family(doc)), **_scenarios(fs.noisy_family(doc))}.items():
         expected = k_react if name.startswith("contact on") else 0.0
         assert float(sc.K_react) == pytest.approx(expected, abs=0.0), name
+        # a threshold-step row's program reacts too: off by a threshold no estimate reaches
+        assert (float(sc.reaction_threshold) >= 1e9) == (not name.startswith("contact on")), name
+
+
+def test_a_threshold_row_reacts_only_in_its_reaction_runs():
+    doc = fs.row_doc("fast", "arm + residual, threshold", None)
+    scs = _scenarios(fs.family(doc))
+    assert {sc.reaction for sc in scs.values()} == {"threshold"}
+    thresholds = {name: float(sc.reaction_threshold) for name, sc in scs.items()}
+    assert all((v < 1e9) == name.startswith("contact on") for name, v in thresholds.items())
 
 
 def test_a_row_without_k_react_reacts_with_zero():

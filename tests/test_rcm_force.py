@@ -1,6 +1,8 @@
 """Holding the RCM under force (issue 17): `control.feedback`, `control.windup`,
-`torque.compensation` and `torque.K_comp` (`rcm_jax.loop.step`), K_comp in the tuner, and the
-[set] keys `motion_hz` and `noise_max` of the tuning file.
+`torque.compensation` and `torque.K_comp` (`rcm_jax.loop.step`), `observer.filter_hz` (the
+low-pass of the reported estimate, which the compensation and the reaction never read), the
+admittance with the RCM law on the measured arm, K_comp in the tuner, and the [set] keys
+`motion_hz` and `noise_max` of the tuning file.
 
 The oracle of every closed-loop test is the joint servo's statics: in equilibrium (qd = qdd = 0)
 the computed-torque law `B (K_P (q_d - q)) + n` and the force at the RCM point `J_c^T f` balance,
@@ -8,16 +10,22 @@ so the arm sits at `q - q_d = B^-1 J_c^T f / K_P` from its reference (B the nomi
 at q, J_c = J6 + lam (J7 - J6) the base-frame linear Jacobian of the RCM point). The simulated arm
 is the nominal arm's consistent twin (`sim.inputs_for(sc).true`): the same joint-space dynamics.
 
-Compile budget (each static combination of a scenario is one ~10-15 s compile): four programs,
-all 1.5 s at dt = 1 ms from `Q_CONV` under a constant force from t = 0.1 s:
+Compile budget (each static combination of a scenario is one ~10-15 s compile): six programs,
+all 1.5 s at dt = 1 ms from `Q_CONV`, the first five under a constant force from t = 0.1 s:
   REFERENCE  `simulate_batch`, feedback 'reference', compensation 'none': 2 N along world x and y.
   RESIDUAL   `simulate_batch`, compensation 'residual': K_comp = 1 and K_comp = 0 (2 N along x).
   FORCE      `simulate`, compensation 'force' (2 N along x).
   MEASURED   our own `lax.scan` over `control_step` (q_d is not logged), feedback 'measured':
              2 N along x; 5 N along x with windup 0.005 rad and encoder noise.
-K_rcm = K_t = 5 /s everywhere: the reference chain starts 0.26 mm off its own RCM target at
-`Q_CONV` and converges at K_rcm; at 5 /s that residue is e^-7.5 of it (0.1 um) at the end, so the
-error left is the force's alone (at the thesis's 0.5 /s it would still be 0.12 mm, 3 % of it).
+  FILTERED   `simulate_batch`, `observer.filter_hz` = 5 Hz, log_every = 1, compensation
+             'residual', reaction 'admittance', 2 N along x: (K_comp, K_react) = (0, 0) (REFERENCE's
+             member 0 filtered), (0, 2e-3) and (1, 0) (RESIDUAL's member 0 filtered).
+  FOLLOWING  `simulate_batch`, feedback 'measured', reaction 'admittance', no force profile but
+             trocar contact at an incision moving 5 mm: K_rcm = K_t = 20 and 40 /s.
+K_rcm = K_t = 5 /s everywhere but FOLLOWING: the reference chain starts 0.26 mm off its own
+RCM target at `Q_CONV` and converges at K_rcm; at 5 /s that residue is e^-7.5 of it (0.1 um) at
+the end, so the error left is the force's alone (at the thesis's 0.5 /s it would still be
+0.12 mm, 3 % of it).
 """
 
 from __future__ import annotations
@@ -43,7 +51,9 @@ F_Y = (0.0, 2.0, 0.0)
 WINDUP = 0.005  # rad, well below the deflection 5 N needs (0.038 rad at joint 6)
 
 
-def _scenario(f=F_X, control=None, torque=None, sensing=None):
+def _scenario(
+    f=F_X, control=None, torque=None, sensing=None, observer=None, reaction=None, log_every=10
+):
     """A constant force f (3,) N world at the RCM point from t = 0.1 s, from Q_CONV."""
     f = np.asarray(f, float)
     amp = float(np.linalg.norm(f))
@@ -56,10 +66,12 @@ def _scenario(f=F_X, control=None, torque=None, sensing=None):
                 "direction": (f / amp).tolist(),
                 "t_on": 0.1,
             },
-            "timing": {"duration": DURATION, "log_every": 10, "settle_time": 0.5},
+            "timing": {"duration": DURATION, "log_every": log_every, "settle_time": 0.5},
             "control": {"K_rcm": [K_LAW] * 3, "K_t": [K_LAW] * 3, **(control or {})},
             "torque": torque or {},
             "sensing": sensing or {},
+            "observer": observer or {},
+            "reaction": reaction or {},
         }
     )
 
@@ -340,3 +352,197 @@ def test_scenario_set_defaults_draw_as_a_file_without_the_keys(tmp_path):
         _tune_config(tmp_path, "explicit", "motion_hz = [0.0, 0.0]\nnoise_max = 0.0"), 4, 5
     )
     jax.tree_util.tree_map(np.testing.assert_array_equal, omitted, explicit)
+
+
+# --------------------------------------------------------------------------------------------
+# observer.filter_hz: the low-pass of the reported estimate; the loops read the raw residual
+
+FILTER_HZ = 5.0  # Hz: time constant 32 ms, a third of the observer's 100 ms (K_0 = 10 /s)
+K_OBS = 10.0  # 1/s, the default K_0 (uniform)
+K_REACT = 2e-3  # m/(N s): 2 N moves the trocar reference 4 um a step, 5 mm over the run
+T_ON = 0.1  # s, the force's onset in `_scenario`
+
+
+@pytest.fixture(scope="module")
+def filtered():
+    """`observer.filter_hz` = 5 Hz, log_every = 1, 2 N along x, no noise (q_meas = q). One
+    program for three members, with compensation 'residual' (K_comp = 0 runs the thesis's
+    loop) and reaction 'admittance' (K_react = 0 leaves the reference where it is):
+      0: K_comp = 0, K_react = 0: the `reference` fixture's member 0, filtered;
+      1: K_comp = 0, K_react = K_REACT: the admittance;
+      2: K_comp = 1, K_react = 0: the `residual` fixture's member 0, filtered.
+    Returns (the batch's trajectory, the controller's params)."""
+    with jax.enable_x64(True):
+        members = [
+            _scenario(
+                torque={"compensation": "residual", "K_comp": k_comp},
+                observer={"filter_hz": FILTER_HZ},
+                reaction={"mode": "admittance", "K_react": k_react},
+                log_every=1,
+            )
+            for k_comp, k_react in ((0.0, 0.0), (0.0, K_REACT), (1.0, 0.0))
+        ]
+        np.testing.assert_array_equal(members[0].K_0, K_OBS)  # `_cascade_lag` assumes it
+        traj = _np(rcm_jax.simulate_batch(sim.stack(members)))
+        return traj, sim.inputs_for(members[0]).nominal
+
+
+def _estimate_world(params, q, lam, r):
+    """(S, 3) N world: R_wb pinv(J_c^T) r of every row (eq. 5.7), J_c = J6 + lam (J7 - J6) of
+    the nominal arm at q (S, 7) rad, lam (S,), residual r (S, 7) N*m."""
+
+    def one(q, lam, r):
+        jac = tool_jacobians(kinematics(params, q))
+        J_c = jac.J6 + lam * (jac.J7 - jac.J6)
+        return params.T_world_base[:3, :3] @ rcm_jax.force_from_residual(J_c, r)
+
+    return np.asarray(jax.jit(jax.vmap(one))(q, lam, r))
+
+
+def _low_pass(r, dt):
+    """The oracle's filter: r_f[k] = r_f[k-1] + a (r[k] - r_f[k-1]), r_f[-1] = 0, with
+    a = 1 - exp(-2 pi f_c dt); r (S, 7) N*m."""
+    a = 1.0 - np.exp(-2.0 * np.pi * FILTER_HZ * dt)
+    out, prev = np.empty_like(r), np.zeros(r.shape[1])
+    for k, r_k in enumerate(r):
+        prev = prev + a * (r_k - prev)
+        out[k] = prev
+    return out
+
+
+def _cascade_lag(tau):
+    """The filter's lag behind a step response, F = 1: the observer's estimate
+    u = 1 - e^(-K_0 tau) through w_c / (s + w_c) (w_c = 2 pi f_c) is
+    y = u - K_0 (e^(-K_0 tau) - e^(-w_c tau)) / (w_c - K_0); returns (u, y) at tau s."""
+    w_c = 2.0 * np.pi * FILTER_HZ
+    u = 1.0 - np.exp(-K_OBS * tau)
+    return u, u - K_OBS * (np.exp(-K_OBS * tau) - np.exp(-w_c * tau)) / (w_c - K_OBS)
+
+
+@pytest.mark.parametrize("member", [0, 1, 2])
+def test_filtered_estimate_is_the_low_passed_residual_through_the_rcm_jacobian(filtered, member):
+    """f_hat[k] = R_wb pinv(J_c^T) r_f[k], r_f the first-order low-pass of the logged raw
+    residual (a = 1 - exp(-2 pi f_c dt), from r_f = 0), J_c at the logged q (= q_meas: no
+    noise) and lambda. Tolerance 1e-9 of |f_hat|: the step's kinematics come from a
+    forward-mode pass (1e-15 relative measured)."""
+    traj, params = filtered
+    tr = _member(traj, member)
+    dt = float(tr.t[1] - tr.t[0])
+    expected = _estimate_world(params, tr.q, tr.lam, _low_pass(tr.residual, dt))
+    scale = np.abs(tr.f_hat).max()
+    assert scale > 1.0  # N: the force is estimated
+    np.testing.assert_allclose(tr.f_hat, expected, rtol=0, atol=1e-9 * scale)
+    # and the raw residual's estimate is another signal (the filter acts)
+    raw = _estimate_world(params, tr.q, tr.lam, tr.residual)
+    assert np.abs(raw - tr.f_hat).max() > 0.1 * scale
+
+
+def test_filtered_estimate_converges_without_bias_and_lags(filtered, reference):
+    """Against the unfiltered run (the `reference` fixture's member 0: the same loop, the
+    filter off): the low-pass has unit gain at DC, so under a constant force the estimates meet;
+    what is left at the end is the cascade's decaying lag F K_0 e^(-K_0 tau) / (w_c - K_0)
+    (tau = time since onset; 9e-7 N, factor 2 for the discrete loop). Shortly after onset the
+    filtered estimate is below the unfiltered one at every sample, and at tau = 50 ms their
+    ratio is the continuous cascade's y / u = 0.53 to 5 % (the 1 ms period against 50 ms)."""
+    traj, _ = filtered
+    tr, unf = _member(traj, 0), _member(reference, 0)
+    every = round((unf.t[1] - unf.t[0]) / (tr.t[1] - tr.t[0]))
+    np.testing.assert_array_equal(tr.t[::every], unf.t)
+    f_filt, f_unf = np.linalg.norm(tr.f_hat[::every], axis=1), np.linalg.norm(unf.f_hat, axis=1)
+    F = np.linalg.norm(F_X)
+    tau_end = unf.t[-1] - T_ON
+    w_c = 2.0 * np.pi * FILTER_HZ
+    lag_end = F * K_OBS * np.exp(-K_OBS * tau_end) / (w_c - K_OBS)
+    assert np.linalg.norm(tr.f_hat[::every][-1] - unf.f_hat[-1]) <= 2.0 * lag_end
+    assert f_unf[-1] == pytest.approx(F, rel=1e-5)  # the unfiltered one is unbiased (e^-14)
+    early = (unf.t > T_ON) & (unf.t <= T_ON + 0.2)
+    assert early.sum() >= 10 and np.all(f_filt[early] < f_unf[early])
+    i = int(np.argmin(np.abs(unf.t - (T_ON + 0.05))))
+    u, y = _cascade_lag(unf.t[i] - T_ON)
+    assert f_filt[i] / f_unf[i] == pytest.approx(y / u, rel=0.05)
+
+
+def test_admittance_moves_the_reference_with_the_unfiltered_estimate(filtered):
+    """Reaction 'admittance' with the filter on: trocar_ref[k+1] - trocar_ref[k] =
+    dt K_react [1, 1, 0] R_wb pinv(J_c^T) r[k], the RAW residual (a low-pass inside the
+    admittance loop makes it oscillate). Tolerance 1e-9 of the largest step (rounding of
+    differences of a 0.5 m position: 1e-11). Built with the filtered residual instead, the step
+    is off by up to 19 % of the largest step (the cascade's lag peaks at 0.19 F): asserted
+    > 10 %."""
+    traj, params = filtered
+    tr = _member(traj, 1)
+    dt = float(tr.t[1] - tr.t[0])
+    step = np.diff(tr.trocar_ref, axis=0)
+    xy = np.array([1.0, 1.0, 0.0])
+    raw = dt * K_REACT * xy * _estimate_world(params, tr.q, tr.lam, tr.residual)[:-1]
+    low = dt * K_REACT * xy * _estimate_world(params, tr.q, tr.lam, _low_pass(tr.residual, dt))
+    size = np.abs(step).max()
+    assert np.linalg.norm(tr.trocar_ref[-1] - tr.trocar_ref[0]) > 1e-3  # m: the reaction acts
+    np.testing.assert_allclose(step, raw, rtol=0, atol=1e-9 * size)
+    assert np.abs(step - low[:-1]).max() > 0.1 * size
+
+
+def test_residual_compensation_reads_the_unfiltered_residual(filtered, residual):
+    """Compensation 'residual', K_comp = 1, filter on: the same run as with the filter off (the
+    `residual` fixture's member 0) in q, qd, tau_cmd and the raw residual, to 1e-12 (two
+    compiled programs may fuse sums differently; they agree bitwise here); only the reported
+    estimate differs (by up to the lag's 0.19 F = 0.37 N; asserted > 0.1 N)."""
+    traj, _ = filtered
+    on, off = _member(traj, 2), _member(residual, 0)
+    every = round((off.t[1] - off.t[0]) / (on.t[1] - on.t[0]))
+    np.testing.assert_array_equal(on.t[::every], off.t)
+    for name in ("q", "qd", "tau_cmd", "residual"):
+        a, b = getattr(on, name)[::every], getattr(off, name)
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=name)
+    assert np.abs(on.f_hat[::every] - off.f_hat).max() > 0.1
+
+
+# --------------------------------------------------------------------------------------------
+# reaction with the RCM law on the measured arm
+
+K_FOLLOW = (20.0, 40.0)  # 1/s, K_rcm = K_t: the tuned gains' range (results/rcm_under_force)
+
+
+@pytest.fixture(scope="module")
+def following():
+    """Feedback 'measured', reaction 'admittance' K_react = 0.05 m/(N s), trocar contact
+    (300 N/m, 5 N s/m) at an incision moving 5 mm along world x at 0.25 Hz, no force profile,
+    1.5 s from Q_CONV (the incision peaks at t = 1 s); K_rcm = K_t = K_FOLLOW[i] (member i)."""
+    with jax.enable_x64(True):
+        members = [
+            rcm_jax.make_scenario(
+                {
+                    "task": {"q0": list(rcm_jax.Q_CONV)},
+                    "timing": {"duration": DURATION, "log_every": 10, "settle_time": 0.5},
+                    "control": {"K_rcm": [k] * 3, "K_t": [k] * 3, "feedback": "measured"},
+                    "contact": {
+                        "stiffness": 300.0,
+                        "damping": 5.0,
+                        "motion_amp": [0.005, 0.0, 0.0],
+                        "motion_hz": 0.25,
+                    },
+                    "reaction": {"mode": "admittance", "K_react": 0.05},
+                }
+            )
+            for k in K_FOLLOW
+        ]
+        return _np(rcm_jax.simulate_batch(sim.stack(members)))
+
+
+@pytest.mark.parametrize("member, limit", [(0, 1e-3), (1, 5e-4)])
+def test_measured_rcm_follows_the_admittance_reference(following, member, limit):
+    """The RCM law on the measured arm is first order in the RCM error (e' = -K_rcm e + v_ref
+    with the reference's velocity v_ref), so the simulated arm's RCM point stays within
+    |e(0)| e^(-K_rcm t) + max|v_ref| / K_rcm of the moving reference; factor 1.25 for the joint
+    servo's own lag (K_P = 2500 /s^2: 20 ms). The reference moves by more than 3 mm (peak
+    speed 11 mm/s) and the error stays below `limit`: 1 mm at 20 /s (the issue's target; the
+    bound is 0.7 mm), 0.5 mm at 40 /s; nothing diverges."""
+    tr, k_rcm = _member(following, member), K_FOLLOW[member]
+    moved = np.linalg.norm(tr.trocar_ref - tr.trocar_ref[0], axis=1)
+    assert moved.max() > 3e-3  # m: the reaction moves the reference with the incision
+    v_ref = np.linalg.norm(np.diff(tr.trocar_ref, axis=0), axis=1) / np.diff(tr.t)  # m/s
+    bound = tr.e_rcm[0] * np.exp(-k_rcm * tr.t) + v_ref.max() / k_rcm
+    assert np.all(tr.e_rcm <= 1.25 * bound)
+    assert tr.e_rcm.max() < limit
+    assert np.linalg.norm(tr.p_rcm - tr.p_rcm[0], axis=1).max() > 3e-3  # the arm follows
+    assert not tr.diverged.any()

@@ -79,6 +79,9 @@ ROWS = (
     ("tuned", "arm + residual, filtered"),
 )
 SCAN = {"K_rcm": (0.5, 5.0, 20.0, 100.0), "K_0": (10.0, 50.0), "K_react": (0.05, 0.1, 0.2)}
+# reaction off inside a row's program (its mode is static): no admittance gain, and a threshold
+# no estimate reaches
+NO_REACTION = {"reaction": {"K_react": 0.0, "threshold": 1e9}}
 COMP_SCAN = {"K_comp": (0.5, 1.0), "mass_scale": (0.8, 1.2)}  # with mismatch, fast gains
 FIGURE_STRUCTURES = ("thesis loop", "RCM on the arm", "residual comp.", "arm + residual")
 
@@ -103,7 +106,7 @@ def family(row_doc: dict) -> dict[str, dict]:
     """The scenarios of one row (one compiled program: equal static fields): name -> document.
     K_react stays as the row sets it only in the reaction run; elsewhere it is 0 (no reaction)."""
     k_react = row_doc.get("reaction", {}).get("K_react", 0.0)
-    no_react = {"reaction": {"K_react": 0.0}}
+    no_react = NO_REACTION
     out = {}
     for axis, d in zip("xyz", np.eye(3), strict=True):
         force = {"kind": "constant", "amplitude": FORCE_N, "t_on": T_ON, "direction": d.tolist()}
@@ -128,9 +131,7 @@ def noisy_family(row_doc: dict) -> dict[str, dict]:
     for i, f in enumerate((1.0, 3.0, 5.0)):
         force = {"kind": "constant", "amplitude": f, "t_on": T_ON, "direction": [1.0, 0.0, 0.0]}
         sensing = {"noise_std": NOISE, "velocity": "difference", "seed": i}
-        out[f"noisy {f:g} N"] = _merge(
-            row_doc, {"reaction": {"K_react": 0.0}}, {"force": force}, {"sensing": sensing}
-        )
+        out[f"noisy {f:g} N"] = _merge(row_doc, NO_REACTION, {"force": force}, {"sensing": sensing})
     return out
 
 
