@@ -49,7 +49,10 @@ _SET_SCHEMA = {
 }
 # [low, high] of a uniform draw
 _RANGES = ("frequency_hz", "amplitude_N", "incision_motion_m", "motion_hz")
-_KINDS = ("constant", "square", "sine", "heartbeat", "breathing_heartbeat")
+# "contact": a member with the scenario's trocar contact and no tool force; when the kinds name it,
+# the members of the other kinds have no contact (the tissue and the tool force apart, so an
+# admittance on the estimate is not taught to balance one against the other)
+_KINDS = ("constant", "square", "sine", "heartbeat", "breathing_heartbeat", "contact")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,6 +203,7 @@ def scenario_set(cfg: TuneConfig, n: int, seed: int):
     members = []
     for i in range(n):
         kind = s["kinds"][i % len(s["kinds"])]
+        split = "contact" in s["kinds"]
         ang = rng.uniform(0, 2 * np.pi)
         u = [float(np.cos(ang)), float(np.sin(ang)), 0.0]
         m_err = s["mass_error"]
@@ -213,6 +217,8 @@ def scenario_set(cfg: TuneConfig, n: int, seed: int):
             amplitude=float(rng.uniform(*s["amplitude_N"])),
             amplitude2=0.25 * float(rng.uniform(*s["amplitude_N"])),
         )
+        if kind == "contact":  # the draws above are kept, so the other members draw as before
+            over["force"].update(kind="none", amplitude=0.0, amplitude2=0.0)
         over["sensing"] = dict(
             over["sensing"], noise_std=s["noise_std"], seed=int(rng.integers(0, 2**31 - 1))
         )
@@ -225,6 +231,8 @@ def scenario_set(cfg: TuneConfig, n: int, seed: int):
         if over["contact"]["stiffness"] > 0:
             amp = float(rng.uniform(*s["incision_motion_m"]))
             over["contact"] = dict(over["contact"], motion_amp=[amp * u[0], amp * u[1], 0.0])
+            if split and kind != "contact":
+                over["contact"]["stiffness"] = 0.0
         # drawn only when set, after the other draws: a file without them draws as before
         if s["motion_hz"][1] > 0 and over["contact"]["stiffness"] > 0:
             over["contact"]["motion_hz"] = float(rng.uniform(*s["motion_hz"]))
