@@ -354,6 +354,27 @@ def test_scenario_set_defaults_draw_as_a_file_without_the_keys(tmp_path):
     jax.tree_util.tree_map(np.testing.assert_array_equal, omitted, explicit)
 
 
+def test_scenario_set_kind_contact_separates_the_tissue_from_the_tool_force(tmp_path):
+    """kinds with "contact": those members keep the scenario's contact and no tool force (zero
+    amplitude, so the loss's normaliser is the contact's); the others keep their tool force and
+    lose the contact. Without "contact" every member has both, as before."""
+    kinds = 'kinds = ["constant", "breathing_heartbeat", "contact"]'
+    split = tune.scenario_set(_tune_config(tmp_path, "split", kinds), 6, 1)
+    both = tune.scenario_set(
+        _tune_config(tmp_path, "both", 'kinds = ["constant", "breathing_heartbeat"]'), 6, 1
+    )
+    stiff = np.asarray(split.contact.stiffness)
+    np.testing.assert_array_equal(stiff, [0.0, 0.0, 300.0, 0.0, 0.0, 300.0])
+    tool = np.abs(np.asarray(split.force.constant)).sum(-1) + np.abs(
+        np.asarray(split.force.sine_amp)
+    ).sum(-1)
+    assert np.all(tool[stiff == 0] > 0) and np.all(tool[stiff > 0] == 0)
+    np.testing.assert_array_equal(np.asarray(both.contact.stiffness), 300.0)
+    # a contact member has its incision motion and feels only the tissue when simulated
+    sc = jax.tree_util.tree_map(lambda x: x[2], split)
+    assert float(np.linalg.norm(np.asarray(sc.contact.motion_amp))) > 0
+
+
 # --------------------------------------------------------------------------------------------
 # observer.filter_hz: the low-pass of the reported estimate; the loops read the raw residual
 
