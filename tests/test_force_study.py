@@ -418,7 +418,7 @@ def test_the_report_tabulates_every_row_and_the_scan_and_the_check():
     assert "| 5 | 10 | 0.1 | no | 0.5 |" in text
     assert "- breathing: max |q_model - q_mjx| (rad): 1.25e-06" in text
     assert "(not run)." in text  # no tuned gains
-    assert "its bias is at most 0.75 %." in text  # the worst sound row's
+    assert "estimate's error) is at most 0.75 %." in text  # the worst sound row's
 
 
 # ------------------------------------------------------------------------------------------

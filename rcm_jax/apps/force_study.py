@@ -544,15 +544,15 @@ def _report(
         f"- Force estimate with {NOISE:g} rad encoder noise and differenced velocities: best "
         f"{noise['estimate_error_noise_pct']:.3g} % ({noise['row']})"
         + (
-            " ("
+            "; the filtered rows: "
             + ", ".join(f"{r['row']}: {r['estimate_error_noise_pct']:.3g} %" for r in filtered)
-            + "; `observer.filter_hz` = 0.5 low-passes the residual that the estimate and the "
-            "compensation read, the reaction reads the unfiltered one)"
+            + " (`observer.filter_hz` = 0.5 low-passes the residual of the reported estimate, "
+            "the compensation and the reaction read the unfiltered one)"
             if filtered
             else ""
         )
-        + ". The scatter is the noise: its bias is at most "
-        f"{max(r['estimate_bias_noise_pct'] for r in sound):.3g} %."
+        + ". Without the filter most of the error is the noise's scatter; the bias (the mean "
+        f"estimate's error) is at most {max(r['estimate_bias_noise_pct'] for r in sound):.3g} %."
     )
     stable = [r for r in rows if not r["diverged"]]
     lines.append(f"- Nothing diverges: {len(stable)} of {len(rows)} rows ran without divergence.")
