@@ -291,9 +291,7 @@ def _cmd_mjcf(args) -> int:
 
     outs = [args.out]
     if args.out is None:  # the checkout's copy for people to read, and the package data
-        import rcm_jax
-
-        packaged = Path(rcm_jax.__file__).resolve().parent / "data" / "lwr4plus.xml"
+        packaged = Path(__file__).resolve().parents[1] / "data" / "lwr4plus.xml"
         checkout = packaged.parents[2]
         if (checkout / "mjcf").is_dir():  # a source checkout, not an installed wheel
             outs = [str(checkout / "mjcf" / "lwr4plus.xml"), str(packaged)]
