@@ -440,15 +440,23 @@ def test_ctrl_c_keeps_the_chunks_done_and_says_how_to_resume(ref, tmp_path):
         stderr=subprocess.PIPE,
     )
     first = store.chunk_path(out, 0)
-    deadline = time.time() + 300
-    while not first.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.005)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
-    stderr = err.decode()
-    assert first.exists(), f"no chunk before the interrupt: {stderr[-2000:]}"
-    kept = len(store.chunk_files(out))
-    assert kept < N_CHUNKS, "the run finished before it could be interrupted"
+    for attempt in range(3):  # the signal must land between chunks: retry if it came too late
+        if attempt:
+            shutil.rmtree(out)
+            proc = subprocess.Popen(
+                proc.args, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+            )
+        deadline = time.time() + 300
+        while not first.exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+        stderr = err.decode()
+        assert first.exists(), f"no chunk before the interrupt: {stderr[-2000:]}"
+        kept = len(store.chunk_files(out))
+        if kept < N_CHUNKS:
+            break
+    assert kept < N_CHUNKS, "the run finished before it could be interrupted (3 tries)"
     assert proc.returncode == 130, stderr[-2000:]
     assert "Traceback" not in stderr, stderr[-2000:]
     # the last thing said is one line: what was kept, where, and how to resume
