@@ -233,24 +233,34 @@ def test_fast_step_equals_the_reference_step(name, rng):
 
 @pytest.mark.float32
 def test_fast_batched_rollout_equals_the_vmapped_reference():
-    """float32, 4 members with their own forces and gains: the batch-last loop of the fast
-    path against `jax.vmap` of the reference rollout, to float32 rounding."""
+    """float32, 4 members with their own forces and gains, 200 steps: the batch-last loop of the
+    fast path against `jax.vmap` of the reference rollout, to float32 rounding. Both log every
+    5th step (the row under `lax.cond`, `rcm_jax.loop.step.logged_row`) and are compared with
+    every 5th row of the reference rollout that logs every step (no conditional)."""
     from rcm_jax.apps.bench.members import thesis_members
 
-    batch = thesis_members(4, 0.2, "model", log_every=1)
-    inputs = sim.inputs_for(batch)
-    fast = jax.jit(lambda b: sim.run_batch(inputs, b, fast=True))(batch)
-    ref = jax.jit(lambda b: sim.run_batch(inputs, b, fast=False))(batch)
-    for field in ref._fields:
-        a, b = np.asarray(getattr(fast, field)), np.asarray(getattr(ref, field))
-        assert a.shape == b.shape, field
-        if a.dtype == bool:
-            assert np.array_equal(a, b), field
-            continue
-        scale = max(1.0, float(np.max(np.abs(b))))
-        # float32 rounding grows through 200 closed-loop steps: measured 1e-6 on q, 2e-4 on qd
-        tol = 5e-3 if field in ("tau_cmd", "qd") else 1e-4
-        assert float(np.max(np.abs(a - b))) / scale < tol, field
+    every = thesis_members(4, 0.2, "model", log_every=1)
+    inputs = sim.inputs_for(every)
+    batch = every.replace(log_every=5)
+    ref_all = jax.jit(lambda b: sim.run_batch(inputs, b, fast=False))(every)
+    want = jax.tree_util.tree_map(lambda x: x[:, ::5], ref_all)
+    for name, got in (
+        ("fast", jax.jit(lambda b: sim.run_batch(inputs, b, fast=True))(batch)),
+        ("reference", jax.jit(lambda b: sim.run_batch(inputs, b, fast=False))(batch)),
+    ):
+        for field in want._fields:
+            a, b = np.asarray(getattr(got, field)), np.asarray(getattr(want, field))
+            assert a.shape == b.shape == (4, 40, *b.shape[2:]), (name, field)
+            if a.dtype == bool:
+                assert np.array_equal(a, b), (name, field)
+                continue
+            scale = max(1.0, float(np.max(np.abs(b))))
+            # float32 rounding grows through 200 closed-loop steps: measured 1e-6 on q, 2e-4 on qd
+            tol = 5e-3 if field in ("tau_cmd", "qd") else 1e-4
+            err = float(np.max(np.abs(a - b))) / scale
+            assert err < tol, (name, field, err)
+        # the rows are those of the sampled steps, not of a neighbour (t and k are exact)
+        np.testing.assert_array_equal(np.asarray(got.t), np.asarray(want.t), name)
 
 
 def test_run_batch_refuses_the_fast_path_for_mjx():

@@ -13,8 +13,8 @@ CPU), so the file compiles exactly two gradient programs, each with its forward 
   MJX    `_x64_mjx_loss`: the mjx backend, 20 steps (x64), compiled once (~70 s) for both starts;
          its finite differences run the same value_and_grad program.
 
-log_every = 1 because log_every > 1 puts a second copy of the control step into the program (the
-unlogged inner scan), which measured ~35 % longer to compile.
+log_every = 1: the step then computes its row without the conditional that log_every > 1 puts
+around it (`rcm_jax.loop.step.logged_row`), the smallest program.
 """
 
 from __future__ import annotations

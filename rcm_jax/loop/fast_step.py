@@ -108,11 +108,18 @@ def _physics(models: Models, sc: Scenario, q, qd, tau, f_world, p_local, kin=Non
     return substeps(sub, q, qd, kin, sc.n_substeps)
 
 
-def fast_control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopState, Trajectory]:
+def fast_control_step(
+    models: Models,
+    sc: Scenario,
+    s: LoopState,
+    log: bool | jax.Array = True,
+    otherwise: Trajectory | None = None,
+) -> tuple[LoopState, Trajectory]:
     """`rcm_jax.loop.step.control_step` on the scalar kernels (backend 'model' only).
 
     Returns (the `LoopState` at t + dt, the logged row: a `Trajectory` without the sample axis,
-    the state at the period's start with this period's estimates)."""
+    the state at the period's start with this period's estimates); log and otherwise as in
+    `control_step`."""
     nominal, dt = models.nominal, sc.dt
     key, q_meas, qd_meas = step.sense(sc, s)
     # --- the measurement's kinematics, B and Bdot in one forward-mode pass
@@ -145,21 +152,15 @@ def fast_control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopS
         beta_q = n - jnp.stack(sk.matvec(Bdot, qd_meas))
         obs = ObserverState(s.observer.p_hat + dt * (tau - beta_q + r), r)
     r_f = step.reported_residual(sc, s, obs.r)
-    cols_c = _contact_columns(ch_m, s.lam)  # (3, 7) as columns, eq. 3.6 linear part
-    rows_c = sk.rows_of(cols_c)
-    f_hat_b = sk.force_from_residual(rows_c, r_f)
     R_wb = nominal.T_world_base[:3, :3]
-    f_hat = R_wb @ sk.stack3(f_hat_b)  # eq. 5.7
-    # 6-D: force and moment about the RCM point (angular rows: the axes up to link 7)
-    rows_w = rows_c + sk.rows_of(sk.angular_jacobian(ch_m, 7))
-    wrench_b = jnp.stack(sk.force_from_residual(rows_w, r_f))
-    wrench = jnp.concatenate([R_wb @ wrench_b[:3], R_wb @ wrench_b[3:]])
-    f_hat_sensor = sk.stack3(sk.rotate_t(ch_m.R[6], f_hat_b))  # eq. 4.9 (force at the sensor)
+
+    def force_estimate(r):
+        """(rows of J_c, eq. 3.6 linear part; f = pinv(J_c^T) r base, 3 scalars)."""
+        rows_c = sk.rows_of(_contact_columns(ch_m, s.lam))
+        return rows_c, sk.force_from_residual(rows_c, r)
+
     # --- reaction (on the unfiltered estimate, as the reference step)
-    if sc.residual_filter_hz == 0:
-        f_react = f_hat
-    else:
-        f_react = R_wb @ sk.stack3(sk.force_from_residual(rows_c, obs.r))
+    f_react = R_wb @ sk.stack3(force_estimate(r_f if sc.residual_filter_hz == 0 else obs.r)[1])
     new = step.next_state(
         s,
         q,
@@ -174,21 +175,28 @@ def fast_control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopS
         key=key,
         dt=dt,
     )
+
     # --- log row (state at the start of this period, estimates of this period)
-    J_app = sk.point_jacobian(ch_true, 7, p_app_b)
-    row = step.log_row(
-        sc,
-        nominal,
-        s,
-        target,
-        sk.stack3(ch_true.p6),
-        p_rcm=p_rcm_true,
-        f_ext=f_world,
-        f_hat=f_hat,
-        f_hat_sensor=f_hat_sensor,
-        wrench_hat=wrench,
-        tau_ext=jnp.stack(sk.matT_vec(J_app, sk.vec(R_wb.T @ f_world))),
-        residual=obs.r,
-        tau_cmd=tau,
-    )
-    return new, row
+    def row() -> Trajectory:
+        rows_c, f_hat_b = force_estimate(r_f)
+        # 6-D: force and moment about the RCM point (angular rows: the axes up to link 7)
+        rows_w = rows_c + sk.rows_of(sk.angular_jacobian(ch_m, 7))
+        wrench_b = jnp.stack(sk.force_from_residual(rows_w, r_f))
+        J_app = sk.point_jacobian(ch_true, 7, p_app_b)
+        return step.log_row(
+            sc,
+            nominal,
+            s,
+            target,
+            sk.stack3(ch_true.p6),
+            p_rcm=p_rcm_true,
+            f_ext=f_world,
+            f_hat=R_wb @ sk.stack3(f_hat_b),  # eq. 5.7
+            f_hat_sensor=sk.stack3(sk.rotate_t(ch_m.R[6], f_hat_b)),  # eq. 4.9 (at the sensor)
+            wrench_hat=jnp.concatenate([R_wb @ wrench_b[:3], R_wb @ wrench_b[3:]]),
+            tau_ext=jnp.stack(sk.matT_vec(J_app, sk.vec(R_wb.T @ f_world))),
+            residual=obs.r,
+            tau_cmd=tau,
+        )
+
+    return new, step.logged_row(log, row, s, otherwise)

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rcm_jax.core import profiles
-from rcm_jax.core.params import thesis_scenario_table
+from rcm_jax.core.params import host_to_device, thesis_scenario_table
 from rcm_jax.core.rcm import ControlOptions, RCMGains
 from rcm_jax.loop.inputs import InputError, shown
 
@@ -127,7 +127,7 @@ class Field:
             return {"float": float, "int": int}.get(self.kind, lambda v: v)(value)
         if self.convert is not None:
             value = CONVERSIONS[self.convert](value)
-        return jnp.asarray(value, self.dtype or dtype)
+        return host_to_device(value, self.dtype or dtype)
 
 
 _T = thesis_scenario_table()

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rcm_jax.core.params import ArmParams
+from rcm_jax.core.params import ArmParams, host_to_device
 from rcm_jax.loop import progress as progress_sink
 from rcm_jax.loop.fast_step import FAST_MIN_BATCH, fast_control_step
 from rcm_jax.loop.physics import (
@@ -39,6 +39,7 @@ from rcm_jax.loop.step import (
     control_step,
     init_state,
     tool_state,
+    zero_row,
 )
 
 __all__ = [
@@ -81,9 +82,11 @@ def rollout(
 ) -> Trajectory:
     """Simulate `sc` with given models; the trajectory holds every `sc.log_every`-th step.
 
-    One `lax.scan` over logged samples, each an inner scan over the unlogged steps, so memory is
-    bounded by the number of samples. Pure: jit it, vmap it, differentiate it. With `progress`,
-    about 50 updates are sent to `rcm_jax.loop.progress` through `jax.debug.callback`. With `remat`,
+    One `lax.scan` over logged samples, each an inner scan over its `log_every` steps, so memory
+    is bounded by the number of samples. The inner scan holds one copy of the step, which computes
+    the row under a conditional in the sample's first step only (`step.logged_row`). Pure: jit
+    it, vmap it, differentiate it. With `progress`, about 50 updates are sent to
+    `rcm_jax.loop.progress` through `jax.debug.callback`. With `remat`,
     each control step is wrapped in `jax.checkpoint`, so reverse-mode memory grows with the
     horizon by one loop state per step instead of all the step's intermediates (`remat=True`
     or "step"). `remat="sample"` also checkpoints each logged sample (nested checkpointing):
@@ -97,13 +100,18 @@ def rollout(
         the `Trajectory` of S = sc.n_steps / sc.log_every samples (leaves (S, ...)).
     """
     return _scan_rollout(
-        init_state(models, sc), lambda s: control_step(models, sc, s), sc, progress, remat
+        init_state(models, sc),
+        lambda s, log, row: control_step(models, sc, s, log, row),
+        sc,
+        progress,
+        remat,
     )
 
 
 def _scan_rollout(state, step_fn, sc: Scenario, progress: bool, remat: bool | str):
     """The scan of `rollout` over the samples of `sc` (its static fields: n_steps, log_every)
-    from `state` with `step_fn(state) -> (state, row)`: one member, or a batch (`run_batch`)."""
+    from `state` with `step_fn(state, log, otherwise) -> (state, row)` (the row where `log`,
+    else `otherwise`; see `step.logged_row`): one member, or a batch (`run_batch`)."""
     if remat not in (False, True, "step", "sample"):
         raise ValueError(f"remat: expected False, True, 'step' or 'sample', got {remat!r}")
     if sc.n_steps % sc.log_every:
@@ -115,14 +123,16 @@ def _scan_rollout(state, step_fn, sc: Scenario, progress: bool, remat: bool | st
     n_samples = sc.n_steps // sc.log_every
     every = max(1, n_samples // 50)
 
-    def unlogged(s, _):
-        s, _ = step_fn(s)
-        return s, None
+    def period(carry, i):
+        # one copy of the step for the logged (i = 0) and the unlogged steps: the row is
+        # computed under a conditional where it is logged, else the carried one passes through
+        s, row = carry
+        return step_fn(s, i == 0, row), None
 
     def advance(s):
-        s, row = step_fn(s)
-        if sc.log_every > 1:
-            s, _ = jax.lax.scan(unlogged, s, None, length=sc.log_every - 1)
+        if sc.log_every == 1:
+            return step_fn(s, True, None)
+        (s, row), _ = jax.lax.scan(period, (s, zero_row(s)), jnp.arange(sc.log_every))
         return s, row
 
     if remat == "sample":
@@ -182,7 +192,7 @@ def consistent_inertials(dtype_name: str) -> dict:
     twin (`physically_consistent(lwr4plus())`, fitted once by `make mjcf`); cached."""
     from rcm_jax.loop.mjcf import read_inertials
 
-    return {k: jnp.asarray(v, dtype_name) for k, v in read_inertials().items()}
+    return {k: host_to_device(v, dtype_name) for k, v in read_inertials().items()}
 
 
 def models_for(nominal: ArmParams, true: ArmParams, mjx_base, sc: Scenario) -> Models:
@@ -240,12 +250,14 @@ def run_batch(
     def init(sc):
         return init_state(models_for(*inputs, sc), sc)
 
-    def step(sc, s):
-        return fast_control_step(models_for(*inputs, sc), sc, s)
+    def step(sc, s, log, row):
+        return fast_control_step(models_for(*inputs, sc), sc, s, log, row)
 
     state = jax.vmap(init, in_axes=-1, out_axes=-1)(batch_t)
-    step_b = jax.vmap(step, in_axes=-1, out_axes=-1)
-    traj = _scan_rollout(state, lambda s: step_b(batch_t, s), batch, progress, remat)
+    step_b = jax.vmap(step, in_axes=(-1, -1, None, -1), out_axes=-1)
+    traj = _scan_rollout(
+        state, lambda s, log, row: step_b(batch_t, s, log, row), batch, progress, remat
+    )
     return jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), traj)
 
 
@@ -303,7 +315,9 @@ def _table64() -> dict[str, np.ndarray]:
     from rcm_jax.core.params import load_params
 
     with jax.ensure_compile_time_eval(), jax.enable_x64(True):
-        return {k: np.asarray(v, np.float64) for k, v in dataclasses.asdict(load_params()).items()}
+        p = load_params()
+        # the fields one by one: `dataclasses.asdict` deep-copies each array (a compiled copy)
+        return {f.name: np.asarray(getattr(p, f.name), np.float64) for f in dataclasses.fields(p)}
 
 
 INERTIALS = ("mass", "com", "inertia")

@@ -36,6 +36,7 @@ substep and the log row).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -326,11 +327,77 @@ def log_row(sc: Scenario, nominal: ArmParams, s: LoopState, target: RCMTarget, p
     )
 
 
-def control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopState, Trajectory]:
+# (size of the vector, or None for a scalar) of each `Trajectory` field in a logged row
+_ROW_SIZES = dict(
+    t=None,
+    q=7,
+    qd=7,
+    lam=None,
+    lambda_d=None,
+    p_rcm=3,
+    trocar_ref=3,
+    trocar_true=3,
+    f_ext=3,
+    f_hat=3,
+    f_hat_sensor=3,
+    wrench_hat=6,
+    tau_ext=7,
+    residual=7,
+    tau_cmd=7,
+    e_rcm=None,
+    e_task=None,
+    diverged=None,
+)
+
+
+def zero_row(s: LoopState) -> Trajectory:
+    """A logged row of zeros (False for `diverged`), shaped as the rows of a step from `s`: one
+    member's state, or a batch's with the batch axis last (rows then end in it too)."""
+    batch = jnp.shape(s.t)
+
+    def zero(name, size):
+        dtype = bool if name == "diverged" else s.t.dtype if name == "t" else s.q.dtype
+        return jnp.zeros(batch if size is None else (size, *batch), dtype)
+
+    return Trajectory(**{name: zero(name, size) for name, size in _ROW_SIZES.items()})
+
+
+def logged_row(
+    log: bool | jax.Array,
+    row: Callable[[], Trajectory],
+    s: LoopState,
+    otherwise: Trajectory | None = None,
+) -> Trajectory:
+    """`row()`, the log row of a step from `s`, where `log` holds, else `otherwise` (None:
+    `zero_row(s)`).
+
+    log: a Python bool (the row is computed or not, as it is traced), or a traced boolean
+    scalar without a batch axis, such as the test of a rollout's loop index: the row is then
+    computed under `lax.cond`, only in the steps that log it. The rollout (`rcm_jax.loop.sim`)
+    runs one copy of the step for its logged and unlogged steps this way, passing the row it
+    carries as `otherwise`: a logged copy beside an unlogged one doubled the program that XLA
+    compiles (measured: the fast step of 1024 members compiled in 17 s with one copy, 36 s with
+    two, on the 2-core CPU), and a `jnp.where` of the carried row against zeros moved the whole
+    row through memory in every step (on the CPU 4x slower per step than passing it through,
+    for a large row). A batched `log` (vmapped over) computes the row everywhere and selects."""
+    if isinstance(log, bool):
+        return row() if log else zero_row(s) if otherwise is None else otherwise
+    return jax.lax.cond(log, row, lambda: zero_row(s) if otherwise is None else otherwise)
+
+
+def control_step(
+    models: Models,
+    sc: Scenario,
+    s: LoopState,
+    log: bool | jax.Array = True,
+    otherwise: Trajectory | None = None,
+) -> tuple[LoopState, Trajectory]:
     """One control period of `sc.dt` s (see the module docstring).
 
     Returns (the `LoopState` at t + dt, the logged row: a `Trajectory` without the sample axis,
-    the state at the period's start with this period's estimates)."""
+    the state at the period's start with this period's estimates). log: whether to compute the
+    row, a Python bool or a traced boolean scalar; where it is false the step returns
+    `otherwise` (None: zeros) as its row (see `logged_row`)."""
     nominal, dt = models.nominal, sc.dt
     t = s.t
     key, q_meas, qd_meas = sense(sc, s)
@@ -359,22 +426,18 @@ def control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopState,
     # --- observer on this period's measurement and torque, and force estimate
     obs = observer_update(nominal, sc.K_0, s.observer, q_meas, qd_meas, tau, dt, n=n, mass=meas)
     r_f = reported_residual(sc, s, obs.r)
-    jac = tool_jacobians(meas.kin)
-    J_c = jac.J6 + s.lam * (jac.J7 - jac.J6)  # (3, 7), eq. 3.6 linear part
-    f_hat_b = force_from_residual(J_c, r_f)
     R_wb = nominal.T_world_base[:3, :3]
-    f_hat = R_wb @ f_hat_b  # eq. 5.7
-    frames = meas.kin.frames
-    p_rcm_b = rcm_point(jac.p6, jac.p7, s.lam)
-    J_w = point_jacobian(frames, 7, p_rcm_b)  # 6-D: force and moment about the RCM point
-    J_w = J_w.at[:3].set(J_c)
-    wrench_b = force_from_residual(J_w, r_f)
-    wrench = jnp.concatenate([R_wb @ wrench_b[:3], R_wb @ wrench_b[3:]])
-    f_hat_sensor = frames[7][:3, :3].T @ f_hat_b  # eq. 4.9 (force part at the flange sensor)
+
+    def force_estimate(r):
+        """(tool Jacobians, J_c (3, 7) of eq. 3.6's linear part, f = pinv(J_c^T) r base)."""
+        jac = tool_jacobians(meas.kin)
+        J_c = jac.J6 + s.lam * (jac.J7 - jac.J6)
+        return jac, J_c, force_from_residual(J_c, r)
+
     # --- reaction: move the trocar reference (x, y) with the estimated world force; it reads
     # the unfiltered estimate: a low-pass inside this loop (0.5 Hz against a 0.25 Hz incision)
     # made the admittance oscillate, contact force 28 N RMS instead of 0.06 N
-    f_react = f_hat if sc.residual_filter_hz == 0 else R_wb @ force_from_residual(J_c, obs.r)
+    f_react = R_wb @ force_estimate(r_f if sc.residual_filter_hz == 0 else obs.r)[2]
     new = next_state(
         s,
         q,
@@ -389,23 +452,32 @@ def control_step(models: Models, sc: Scenario, s: LoopState) -> tuple[LoopState,
         key=key,
         dt=dt,
     )
+
     # --- log row (state at the start of this period, estimates of this period)
-    T7 = kin_true.frames[7]
-    p_app_b = T7[:3, :3] @ p_local + T7[:3, 3]
-    J_app = point_jacobian(kin_true.frames, 7, p_app_b)[:3]
-    row = log_row(
-        sc,
-        nominal,
-        s,
-        target,
-        st_true.jac.p6,
-        p_rcm=st_true.p_rcm,
-        f_ext=f_world,
-        f_hat=f_hat,
-        f_hat_sensor=f_hat_sensor,
-        wrench_hat=wrench,
-        tau_ext=J_app.T @ (R_wb.T @ f_world),
-        residual=obs.r,
-        tau_cmd=tau,
-    )
-    return new, row
+    def row() -> Trajectory:
+        jac, J_c, f_hat_b = force_estimate(r_f)
+        frames = meas.kin.frames
+        p_rcm_b = rcm_point(jac.p6, jac.p7, s.lam)
+        J_w = point_jacobian(frames, 7, p_rcm_b)  # 6-D: force and moment about the RCM point
+        J_w = J_w.at[:3].set(J_c)
+        wrench_b = force_from_residual(J_w, r_f)
+        T7 = kin_true.frames[7]
+        p_app_b = T7[:3, :3] @ p_local + T7[:3, 3]
+        J_app = point_jacobian(kin_true.frames, 7, p_app_b)[:3]
+        return log_row(
+            sc,
+            nominal,
+            s,
+            target,
+            st_true.jac.p6,
+            p_rcm=st_true.p_rcm,
+            f_ext=f_world,
+            f_hat=R_wb @ f_hat_b,  # eq. 5.7
+            f_hat_sensor=frames[7][:3, :3].T @ f_hat_b,  # eq. 4.9 (force at the flange sensor)
+            wrench_hat=jnp.concatenate([R_wb @ wrench_b[:3], R_wb @ wrench_b[3:]]),
+            tau_ext=J_app.T @ (R_wb.T @ f_world),
+            residual=obs.r,
+            tau_cmd=tau,
+        )
+
+    return new, logged_row(log, row, s, otherwise)
