@@ -428,11 +428,28 @@ def test_a_kill_between_chunk_and_meta_is_recounted_from_the_chunks(ref, tmp_pat
 # Ctrl-C
 
 
+# `rcm-jax sweep` in a subprocess that holds still after writing chunk 0, so that the test's
+# Ctrl-C lands between two chunks however busy the machine is (polling for the file and then
+# signalling was too slow under the test suite's load: the 7 later chunks finished first)
+_HOLD_AFTER_CHUNK_0 = """
+import sys, time
+from rcm_jax.apps.sweep import store
+save = store.save_chunk
+def save_then_hold(path, *args, **kwargs):
+    save(path, *args, **kwargs)
+    if path.name == "chunk_00000.npz":
+        time.sleep(120)
+store.save_chunk = save_then_hold
+from rcm_jax.apps.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 def test_ctrl_c_keeps_the_chunks_done_and_says_how_to_resume(ref, tmp_path):
     out = tmp_path / "store"
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(  # bytes, not text: universal newlines would turn "\r" into "\n"
-        [sys.executable, "-m", "rcm_jax.apps.cli", "sweep", str(ref.path), "--out", str(out)]
+        [sys.executable, "-c", _HOLD_AFTER_CHUNK_0, "sweep", str(ref.path), "--out", str(out)]
         + ["--no-plot"],
         cwd=ROOT,
         env=env,
@@ -440,23 +457,16 @@ def test_ctrl_c_keeps_the_chunks_done_and_says_how_to_resume(ref, tmp_path):
         stderr=subprocess.PIPE,
     )
     first = store.chunk_path(out, 0)
-    for attempt in range(3):  # the signal must land between chunks: retry if it came too late
-        if attempt:
-            shutil.rmtree(out)
-            proc = subprocess.Popen(
-                proc.args, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-            )
-        deadline = time.time() + 300
-        while not first.exists() and proc.poll() is None and time.time() < deadline:
-            time.sleep(0.005)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
-        stderr = err.decode()
-        assert first.exists(), f"no chunk before the interrupt: {stderr[-2000:]}"
-        kept = len(store.chunk_files(out))
-        if kept < N_CHUNKS:
-            break
-    assert kept < N_CHUNKS, "the run finished before it could be interrupted (3 tries)"
+    deadline = time.time() + 300
+    while not first.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    time.sleep(0.2)  # chunk 0 is on disk, its writer holds
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    stderr = err.decode()
+    assert first.exists(), f"no chunk before the interrupt: {stderr[-2000:]}"
+    kept = len(store.chunk_files(out))
+    assert kept == 1, stderr[-2000:]
     assert proc.returncode == 130, stderr[-2000:]
     assert "Traceback" not in stderr, stderr[-2000:]
     # the last thing said is one line: what was kept, where, and how to resume
