@@ -429,10 +429,12 @@ def test_a_kill_between_chunk_and_meta_is_recounted_from_the_chunks(ref, tmp_pat
 
 
 # `rcm-jax sweep` in a subprocess that holds still after writing chunk 0, so that the test's
-# Ctrl-C lands between two chunks however busy the machine is (polling for the file and then
-# signalling was too slow under the test suite's load: the 7 later chunks finished first)
+# Ctrl-C lands between two chunks however fast the chunks run, and that takes SIGINT as Python's
+# KeyboardInterrupt even where it inherits the signal ignored (a shell's background job, e.g.
+# `make test &`, ignores it, and so did every process below: the sweep then ran to its end)
 _HOLD_AFTER_CHUNK_0 = """
-import sys, time
+import signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from rcm_jax.apps.sweep import store
 save = store.save_chunk
 def save_then_hold(path, *args, **kwargs):
