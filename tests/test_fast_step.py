@@ -223,12 +223,15 @@ def test_fast_step_equals_the_reference_step(name, rng):
             fast_control_step(models, sc, s),
             control_step(models, sc, s),
         )
+        # a non-Python switch: the row under `lax.cond`, its two scalar passes recomputed
+        _, row_cond = fast_control_step(models, sc, s, jnp.asarray(True))
     for (path, a), b in zip(
         jax.tree_util.tree_leaves_with_path(new), jax.tree_util.tree_leaves(new_ref), strict=True
     ):
         _close(a, b, 1e-9, f"{name} state {jax.tree_util.keystr(path)}")
     for field in row_ref._fields:
         _close(getattr(row, field), getattr(row_ref, field), 1e-9, f"{name} row {field}")
+        _close(getattr(row_cond, field), getattr(row_ref, field), 1e-9, f"{name} cond {field}")
 
 
 @pytest.mark.float32

@@ -10,12 +10,13 @@ every `log_every`-th step is checked on whole rollouts in `test_fast_step.py`.
 from __future__ import annotations
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import rcm_jax
-from rcm_jax.loop import sim, step
+from rcm_jax.loop import fast_step, sim, step
 from rcm_jax.loop.scenario import make_scenario
 
 TIMING = {"duration": 0.02, "log_every": 10, "settle_time": 0.0}
@@ -27,19 +28,58 @@ def _scenario(**over):
 
 @pytest.mark.parametrize("fast", [False, True], ids=["reference", "fast"])
 def test_a_rollout_traces_the_control_step_once(monkeypatch, fast):
-    name = "fast_control_step" if fast else "control_step"
-    real = getattr(sim, name)
-    calls = []
+    # the fast path's step is its state update (`_advance`) and its row (`_row`), called by
+    # `batched_fast_step` with the row's switch
+    if fast:
+        counted = [(fast_step, "_advance"), (fast_step, "_row"), (sim, "batched_fast_step")]
+    else:
+        counted = [(sim, "control_step")]
+    calls = {name: [] for _, name in counted}
 
-    def counting(*args, **kwargs):
-        calls.append(kwargs.get("log", args[3] if len(args) > 3 else True))
-        return real(*args, **kwargs)
+    def counting(name, real):
+        def f(*args, **kwargs):
+            calls[name].append(kwargs.get("log", args[3] if len(args) > 3 else True))
+            return real(*args, **kwargs)
 
-    monkeypatch.setattr(sim, name, counting)
+        return f
+
+    for module, name in counted:
+        monkeypatch.setattr(module, name, counting(name, getattr(module, name)))
     batch = sim.tile(_scenario(), 2)
     jax.make_jaxpr(lambda b: sim.run_batch(sim.inputs_for(b), b, fast=fast))(batch)
-    assert len(calls) == 1, calls
-    assert isinstance(calls[0], jax.core.Tracer), "the row's switch must be the traced loop index"
+    for name, seen in calls.items():
+        assert len(seen) == 1, (name, seen)
+    switch = calls["batched_fast_step" if fast else "control_step"][0]
+    assert isinstance(switch, jax.core.Tracer), "the row's switch must be the traced loop index"
+
+
+def _conds(jaxpr):
+    """The `cond` equations of a jaxpr and of every jaxpr inside it."""
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "cond":
+            yield eqn
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            yield from _conds(sub)
+
+
+def test_the_fast_paths_row_conditional_keeps_the_batch_axis_last():
+    """`lax.cond` under a vmap over the last axis moves its batched operands to axis 0 (and the
+    row back): the fast path calls it outside its vmap, on operands and a row whose batch axis
+    stays last, and hands it the few values of the row, not the step's scalar passes."""
+    n = 11  # no array of the step has an axis of this size but the batch's
+    batch = sim.tile(_scenario(), n)
+    closed = jax.make_jaxpr(lambda b: sim.run_batch(sim.inputs_for(b), b, fast=True))(batch)
+    n_fields = len(step.Trajectory._fields)
+    rows = [e for e in _conds(closed.jaxpr) if len(e.outvars) == n_fields]
+    assert len(rows) == 1, [len(e.outvars) for e in _conds(closed.jaxpr)]
+    eqn = rows[0]
+    operands = [v.aval.shape for v in eqn.invars[1:]]  # after the branch index
+    batched = [shape for shape in operands if n in shape]
+    assert batched and all(shape[-1] == n for shape in batched), operands
+    assert all(v.aval.shape[-1] == n for v in eqn.outvars), [v.aval.shape for v in eqn.outvars]
+    # the row's own inputs (7 arrays), the start state, the carried row and the scenario's
+    # leaves; the passes' scalars (130-odd) computed outside would come on top
+    assert len(batched) < 80, len(batched)  # measured: 44 (before: 138, batch on axis 0)
 
 
 @pytest.mark.parametrize("batch_last", [False, True], ids=["one member", "batch last"])

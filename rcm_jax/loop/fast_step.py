@@ -3,18 +3,21 @@
 `fast_control_step` is `rcm_jax.loop.step.control_step` (the reference: same state, same row,
 same options) computed with `rcm_jax.core.scalar`: the DH chain, RNEA, CRBA and its tangent
 written out as scalar formulas, the linear systems by unrolled LDL^T. `rcm_jax.loop.sim.run_batch`
-runs it with the batch axis last, every scalar one contiguous row of the batch, for the `model`
-backend at `FAST_MIN_BATCH` members or more. Measured (`rcm-jax bench`, float32, the bench
-members): 3.8x the reference step's throughput at 1024 members on a 2-core CPU, 6.7x at 262144
-on one H200, for 3.5x (CPU) and 3.5-7x (GPU) its compile time, which is why single runs, small
-batches and gradients keep the reference step. On the CPU, XLA fuses each output of the step
-into its own loop that recomputes what it reads (the CPU backend has no multi-output fusion),
-so XLA's flop count per member-step exceeds the formulas' own; on the GPU it is 0.6x the
-reference step's, and the bytes per member-step 0.25x. Tests check the two steps equal in
-float64 for every option and the two rollouts equal to float32 rounding.
+runs it as `batched_fast_step`, with the batch axis last (every scalar one contiguous row of the
+batch), for the `model` backend at `FAST_MIN_BATCH` members or more. It runs several times the
+reference step's throughput on the CPU and the GPU for about twice its compile time on the CPU
+(more on the GPU), which is why single runs, small batches and gradients keep the reference
+step: `results/bench/cpu.md` and `gpu.md` hold the measured ratios. XLA's CPU backend fuses the
+scalar formulas into loops over the batch; without multi-output fusion
+(`rcm_jax.configure_xla_cpu` turns it on) each output's loop recomputes what it reads. Tests
+check the two steps equal in float64 for every option and the two rollouts equal to float32
+rounding.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -108,18 +111,29 @@ def _physics(models: Models, sc: Scenario, q, qd, tau, f_world, p_local, kin=Non
     return substeps(sub, q, qd, kin, sc.n_substeps)
 
 
-def fast_control_step(
-    models: Models,
-    sc: Scenario,
-    s: LoopState,
-    log: bool | jax.Array = True,
-    otherwise: Trajectory | None = None,
-) -> tuple[LoopState, Trajectory]:
-    """`rcm_jax.loop.step.control_step` on the scalar kernels (backend 'model' only).
+class _RowInputs(NamedTuple):
+    """What the log row of a step reads beside the step's start state and scenario: the
+    measurement q_meas, the commanded torque, this period's residuals (raw, reported), the world
+    force, the world P_rcm and the point of the force (P6 base frame)."""
 
-    Returns (the `LoopState` at t + dt, the logged row: a `Trajectory` without the sample axis,
-    the state at the period's start with this period's estimates); log and otherwise as in
-    `control_step`."""
+    q_meas: jax.Array
+    tau: jax.Array
+    r: jax.Array
+    r_f: jax.Array
+    f_world: jax.Array
+    p_rcm: jax.Array
+    p_app_b: tuple
+
+
+def _force_estimate(ch: sk.Chain, lam, r) -> tuple:
+    """(rows of J_c, eq. 3.6 linear part; f = pinv(J_c^T) r base, 3 scalars)."""
+    rows_c = sk.rows_of(_contact_columns(ch, lam))
+    return rows_c, sk.force_from_residual(rows_c, r)
+
+
+def _advance(models: Models, sc: Scenario, s: LoopState):
+    """The state at t + dt, the `_RowInputs` of the period, and its two scalar passes (the
+    measurement's on the nominal arm, the true arm's at s.q)."""
     nominal, dt = models.nominal, sc.dt
     key, q_meas, qd_meas = step.sense(sc, s)
     # --- the measurement's kinematics, B and Bdot in one forward-mode pass
@@ -153,14 +167,8 @@ def fast_control_step(
         obs = ObserverState(s.observer.p_hat + dt * (tau - beta_q + r), r)
     r_f = step.reported_residual(sc, s, obs.r)
     R_wb = nominal.T_world_base[:3, :3]
-
-    def force_estimate(r):
-        """(rows of J_c, eq. 3.6 linear part; f = pinv(J_c^T) r base, 3 scalars)."""
-        rows_c = sk.rows_of(_contact_columns(ch_m, s.lam))
-        return rows_c, sk.force_from_residual(rows_c, r)
-
     # --- reaction (on the unfiltered estimate, as the reference step)
-    f_react = R_wb @ sk.stack3(force_estimate(r_f if sc.residual_filter_hz == 0 else obs.r)[1])
+    f_react = R_wb @ sk.stack3(_force_estimate(ch_m, s.lam, obs.r)[1])
     new = step.next_state(
         s,
         q,
@@ -175,28 +183,83 @@ def fast_control_step(
         key=key,
         dt=dt,
     )
+    row_inputs = _RowInputs(q_meas, tau, obs.r, r_f, f_world, p_rcm_true, p_app_b)
+    return new, row_inputs, ch_m, ch_true
 
-    # --- log row (state at the start of this period, estimates of this period)
-    def row() -> Trajectory:
-        rows_c, f_hat_b = force_estimate(r_f)
-        # 6-D: force and moment about the RCM point (angular rows: the axes up to link 7)
-        rows_w = rows_c + sk.rows_of(sk.angular_jacobian(ch_m, 7))
-        wrench_b = jnp.stack(sk.force_from_residual(rows_w, r_f))
-        J_app = sk.point_jacobian(ch_true, 7, p_app_b)
-        return step.log_row(
-            sc,
-            nominal,
-            s,
-            target,
-            sk.stack3(ch_true.p6),
-            p_rcm=p_rcm_true,
-            f_ext=f_world,
-            f_hat=R_wb @ sk.stack3(f_hat_b),  # eq. 5.7
-            f_hat_sensor=sk.stack3(sk.rotate_t(ch_m.R[6], f_hat_b)),  # eq. 4.9 (at the sensor)
-            wrench_hat=jnp.concatenate([R_wb @ wrench_b[:3], R_wb @ wrench_b[3:]]),
-            tau_ext=jnp.stack(sk.matT_vec(J_app, sk.vec(R_wb.T @ f_world))),
-            residual=obs.r,
-            tau_cmd=tau,
+
+def _row(models: Models, sc: Scenario, s: LoopState, ri: _RowInputs, ch_m=None, ch_true=None):
+    """The log row of the period from `s` (state at its start, estimates of the period); the
+    two scalar passes are recomputed where not given (under the row's conditional: its operands
+    are then the few `_RowInputs`, not the passes' 130-odd scalars)."""
+    nominal = models.nominal
+    ch_m = sk.chain(nominal, ri.q_meas) if ch_m is None else ch_m
+    ch_true = sk.chain(models.true, s.q) if ch_true is None else ch_true
+    R_wb = nominal.T_world_base[:3, :3]
+    rows_c, f_hat_b = _force_estimate(ch_m, s.lam, ri.r_f)
+    # 6-D: force and moment about the RCM point (angular rows: the axes up to link 7)
+    rows_w = rows_c + sk.rows_of(sk.angular_jacobian(ch_m, 7))
+    wrench_b = jnp.stack(sk.force_from_residual(rows_w, ri.r_f))
+    J_app = sk.point_jacobian(ch_true, 7, ri.p_app_b)
+    return step.log_row(
+        sc,
+        nominal,
+        s,
+        step.task_target(nominal, sc, s),
+        sk.stack3(ch_true.p6),
+        p_rcm=ri.p_rcm,
+        f_ext=ri.f_world,
+        f_hat=R_wb @ sk.stack3(f_hat_b),  # eq. 5.7
+        f_hat_sensor=sk.stack3(sk.rotate_t(ch_m.R[6], f_hat_b)),  # eq. 4.9 (at the sensor)
+        wrench_hat=jnp.concatenate([R_wb @ wrench_b[:3], R_wb @ wrench_b[3:]]),
+        tau_ext=jnp.stack(sk.matT_vec(J_app, sk.vec(R_wb.T @ ri.f_world))),
+        residual=ri.r,
+        tau_cmd=ri.tau,
+    )
+
+
+def fast_control_step(
+    models: Models,
+    sc: Scenario,
+    s: LoopState,
+    log: bool | jax.Array = True,
+    otherwise: Trajectory | None = None,
+) -> tuple[LoopState, Trajectory]:
+    """`rcm_jax.loop.step.control_step` on the scalar kernels (backend 'model' only).
+
+    Returns (the `LoopState` at t + dt, the logged row: a `Trajectory` without the sample axis,
+    the state at the period's start with this period's estimates); log and otherwise as in
+    `control_step`. Batches: `batched_fast_step`."""
+    new, ri, ch_m, ch_true = _advance(models, sc, s)
+    if not isinstance(log, bool):  # the row under a conditional recomputes the two passes
+        ch_m = ch_true = None
+    return new, step.logged_row(log, lambda: _row(models, sc, s, ri, ch_m, ch_true), s, otherwise)
+
+
+def batched_fast_step(
+    models_of: Callable[[Scenario], Models],
+    batch: Scenario,
+    s: LoopState,
+    log: bool | jax.Array = True,
+    otherwise: Trajectory | None = None,
+) -> tuple[LoopState, Trajectory]:
+    """`fast_control_step` over a batch with the batch axis last: the leaves of `batch`, `s`,
+    `otherwise` and of the returned state and row end in it. models_of(sc): one member's
+    `Models` from its scenario.
+
+    A traced `log` (the rollout's loop index) keeps the row's `lax.cond` outside the vmap:
+    `lax.cond` under vmap moves its batched operands to axis 0, transposing the carried row in
+    and out of the conditional in every step."""
+
+    def vmapped(f):
+        return jax.vmap(f, in_axes=-1, out_axes=-1)
+
+    if isinstance(log, bool):
+        return vmapped(lambda sc, s, o: fast_control_step(models_of(sc), sc, s, log, o))(
+            batch, s, otherwise
         )
+    new, ri = vmapped(lambda sc, s: _advance(models_of(sc), sc, s)[:2])(batch, s)
+
+    def row():
+        return vmapped(lambda sc, s, ri: _row(models_of(sc), sc, s, ri))(batch, s, ri)
 
     return new, step.logged_row(log, row, s, otherwise)

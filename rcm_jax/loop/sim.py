@@ -21,7 +21,7 @@ import numpy as np
 
 from rcm_jax.core.params import ArmParams, host_to_device
 from rcm_jax.loop import progress as progress_sink
-from rcm_jax.loop.fast_step import FAST_MIN_BATCH, fast_control_step
+from rcm_jax.loop.fast_step import FAST_MIN_BATCH, batched_fast_step
 from rcm_jax.loop.physics import (
     COULOMB_SMOOTHING,
     Models,
@@ -231,9 +231,9 @@ def run_batch(
     scalar kernels, the loop carrying the state with the batch axis last, (7, B) per joint
     vector, so that each scalar is one contiguous row of the batch); None: for the `model`
     backend from `FAST_MIN_BATCH` members on. It equals the vmapped reference step to float32
-    rounding (tested) and runs 3.8x faster on a 2-core CPU at 1024 members and 6.7x on one
-    H200 at 262144, but compiles 3.5-7x longer (measured: `rcm-jax bench`). The `mjx` backend
-    always takes the reference step. remat: as in `rollout`.
+    rounding (tested) and runs several times faster, but compiles longer (measured ratios:
+    `rcm-jax bench`, `results/bench/cpu.md` and `gpu.md`). The `mjx` backend always takes the
+    reference step. remat: as in `rollout`.
     """
     if fast is None:
         fast = batch.backend == "model" and batch.q0.shape[0] >= FAST_MIN_BATCH
@@ -250,13 +250,16 @@ def run_batch(
     def init(sc):
         return init_state(models_for(*inputs, sc), sc)
 
-    def step(sc, s, log, row):
-        return fast_control_step(models_for(*inputs, sc), sc, s, log, row)
+    def models_of(sc):
+        return models_for(*inputs, sc)
 
     state = jax.vmap(init, in_axes=-1, out_axes=-1)(batch_t)
-    step_b = jax.vmap(step, in_axes=(-1, -1, None, -1), out_axes=-1)
     traj = _scan_rollout(
-        state, lambda s, log, row: step_b(batch_t, s, log, row), batch, progress, remat
+        state,
+        lambda s, log, row: batched_fast_step(models_of, batch_t, s, log, row),
+        batch,
+        progress,
+        remat,
     )
     return jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), traj)
 

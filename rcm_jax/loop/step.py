@@ -379,7 +379,10 @@ def logged_row(
     compiles (measured: the fast step of 1024 members compiled in 17 s with one copy, 36 s with
     two, on the 2-core CPU), and a `jnp.where` of the carried row against zeros moved the whole
     row through memory in every step (on the CPU 4x slower per step than passing it through,
-    for a large row). A batched `log` (vmapped over) computes the row everywhere and selects."""
+    for a large row). A batched `log` (vmapped over) computes the row everywhere and selects;
+    under a vmap with the batch on another axis than 0, an unbatched `log` moves the conditional's
+    batched operands to axis 0 and back, which is why the batch-last fast path calls this outside
+    its vmap (`rcm_jax.loop.fast_step.batched_fast_step`)."""
     if isinstance(log, bool):
         return row() if log else zero_row(s) if otherwise is None else otherwise
     return jax.lax.cond(log, row, lambda: zero_row(s) if otherwise is None else otherwise)
@@ -437,7 +440,7 @@ def control_step(
     # --- reaction: move the trocar reference (x, y) with the estimated world force; it reads
     # the unfiltered estimate: a low-pass inside this loop (0.5 Hz against a 0.25 Hz incision)
     # made the admittance oscillate, contact force 28 N RMS instead of 0.06 N
-    f_react = R_wb @ force_estimate(r_f if sc.residual_filter_hz == 0 else obs.r)[2]
+    f_react = R_wb @ force_estimate(obs.r)[2]
     new = next_state(
         s,
         q,
