@@ -64,7 +64,13 @@ def test_kernel_rows_carry_xla_flop_counts():
 
 
 @pytest.mark.parametrize(
-    ("scalar", "reference"), [("rnea_scalar", "rnea"), ("crba_scalar", "crba")]
+    ("scalar", "reference"),
+    [
+        ("rnea_scalar", "rnea"),
+        ("crba_scalar", "crba"),
+        ("rnea_scalar_loops", "rnea"),
+        ("crba_scalar_loops", "crba"),
+    ],
 )
 def test_batch_last_kernels_compute_what_the_reference_kernels_do(scalar, reference):
     """The scalar kernels' rows (one (n,) row per scalar) are the vmapped reference kernel's

@@ -26,13 +26,23 @@ KERNELS = {
     "observer_step": ("observer_step", "observer + force estimate"),
     "rnea_scalar": ("rnea", "scalar RNEA"),
     "crba_scalar": ("mass_matrix", "scalar CRBA"),
+    "rnea_scalar_loops": ("rnea", "scalar RNEA, one loop per output"),
+    "crba_scalar_loops": ("mass_matrix", "scalar CRBA, one loop per output"),
 }
 # kernels of `rcm_jax.core.scalar`, the fast path's: vmapped with the batch axis last (states
 # (7, n)), each scalar of their formulas one contiguous row of the batch. They return what the
 # fast step consumes, one (n,) row per scalar (tau: 7 rows; B: 7 x 7 rows), not one stacked
 # array: XLA's CPU backend fuses a stack of rows into one loop that recomputes each row's whole
 # expression (the scalar CRBA stacked to (7, 7, n) ran at 1.6e5 calls/s, as rows 1.2e6).
-BATCH_LAST = ("rnea_scalar", "crba_scalar")
+BATCH_LAST = ("rnea_scalar", "crba_scalar", "rnea_scalar_loops", "crba_scalar_loops")
+# the same kernels compiled without the multi-output fusion that `rcm_jax.configure_xla_cpu`
+# turns on for the closed loop (XLA's backend options of this compile only, replacing the
+# process's): each output becomes one loop over the batch that recomputes what it reads, where
+# multi-output fusion split the scalar RNEA into about 90 loops (measured on the 2-core CPU,
+# float64, 4096 states: 8.1e5 calls/s against 4.6e5; the scalar CRBA loses, 2.7e5 against
+# 6.4e5). Users get the same with `jax.jit(f, compiler_options=SINGLE_LOOPS)`.
+SINGLE_LOOPS = {"xla_backend_extra_options": ""}
+_LOOPS = ("rnea_scalar_loops", "crba_scalar_loops")
 
 
 def kernel_fns(params: ArmParams) -> dict:
@@ -62,6 +72,8 @@ def kernel_fns(params: ArmParams) -> dict:
         "observer_step": observer_step,
         "rnea_scalar": lambda q, qd, qdd: sk.rnea(params, sk.chain(params, q), qd, qdd),
         "crba_scalar": lambda q, qd, qdd: sk.crba(params, sk.chain(params, q)),
+        "rnea_scalar_loops": lambda q, qd, qdd: sk.rnea(params, sk.chain(params, q), qd, qdd),
+        "crba_scalar_loops": lambda q, qd, qdd: sk.crba(params, sk.chain(params, q)),
     }
 
 
@@ -72,7 +84,10 @@ def kernel_program(kernel: str, n: int, x64: bool):
     dtype = jnp.float64 if x64 else jnp.float32
     states = tuple(jnp.asarray(x, dtype) for x in random_states(n))
     if kernel in BATCH_LAST:
-        fn = jax.jit(jax.vmap(kernel_fns(lwr4plus())[kernel], in_axes=-1, out_axes=-1))
+        fn = jax.jit(
+            jax.vmap(kernel_fns(lwr4plus())[kernel], in_axes=-1, out_axes=-1),
+            compiler_options=SINGLE_LOOPS if kernel in _LOOPS else None,
+        )
         return fn, tuple(x.T for x in states), dtype
     fn = jax.jit(jax.vmap(kernel_fns(lwr4plus())[kernel]))
     return fn, states, dtype
