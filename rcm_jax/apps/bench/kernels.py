@@ -63,7 +63,7 @@ def kernel_fns(params: ArmParams) -> dict:
         _, _, J6, J7 = kinematics.p6_p7_jacobians(params, q)
         return observer.force_from_residual(J6 + sc.lambda0 * (J7 - J6), new.r)
 
-    return {
+    fns = {
         "rnea": lambda q, qd, qdd: dynamics.rnea(params, q, qd, qdd),
         "crba": lambda q, qd, qdd: dynamics.crba(params, q),
         "mass_matrix_ne": lambda q, qd, qdd: dynamics.mass_matrix_ne(params, q),
@@ -72,9 +72,10 @@ def kernel_fns(params: ArmParams) -> dict:
         "observer_step": observer_step,
         "rnea_scalar": lambda q, qd, qdd: sk.rnea(params, sk.chain(params, q), qd, qdd),
         "crba_scalar": lambda q, qd, qdd: sk.crba(params, sk.chain(params, q)),
-        "rnea_scalar_loops": lambda q, qd, qdd: sk.rnea(params, sk.chain(params, q), qd, qdd),
-        "crba_scalar_loops": lambda q, qd, qdd: sk.crba(params, sk.chain(params, q)),
     }
+    # the same functions, compiled with other options (`kernel_program`)
+    fns.update({f"{name}_loops": fns[name] for name in ("rnea_scalar", "crba_scalar")})
+    return fns
 
 
 def kernel_program(kernel: str, n: int, x64: bool):
