@@ -70,6 +70,7 @@ def test_kernel_rows_carry_xla_flop_counts():
         ("crba_scalar", "crba"),
         ("rnea_scalar_loops", "rnea"),
         ("crba_scalar_loops", "crba"),
+        ("rnea_links", "rnea"),
     ],
 )
 def test_batch_last_kernels_compute_what_the_reference_kernels_do(scalar, reference):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import rcm_jax
+from rcm_jax.apps.bench.kernels import SINGLE_LOOPS
 from rcm_jax.core import dynamics as dyn
 from rcm_jax.core import kinematics as kin_
 from rcm_jax.core import observer as obs
@@ -114,6 +115,64 @@ def test_scalar_rnea_and_crba_equal_pinocchio(params, states):
         M = pin.crba(model, data, qn)
         M = np.triu(M) + np.triu(M, 1).T
         _close(crba(q), M, what="crba vs Pinocchio")
+
+
+def test_link_frame_rnea_equals_pinocchio_and_the_reference_rnea(params, states):
+    """`rnea_links` with the parameters as trace-time constants (zeros and +-1 folded away),
+    with them traced (every product kept), with friction, another gravity and qdd None."""
+    pin = pytest.importorskip("pinocchio")
+    model = pinocchio_model(params)
+    data = model.createData()
+    eta = jnp.array([1.0, 2.0, 0.5, 0.7, 0.3, 0.2, 0.1])
+    pf = params.replace(viscous_friction=eta)
+    g = jnp.array([1.0, -2.0, 3.0])
+
+    def both(p, q, qd, qdd):
+        return (
+            jnp.stack(sk.rnea_links(p, q, qd, qdd)),
+            jnp.stack(sk.rnea_links(p, q, qd, None, gravity=g, friction=False)),
+        )
+
+    constant = jax.jit(lambda q, qd, qdd: both(pf, q, qd, qdd))
+    traced = jax.jit(both)
+    for q, qd, qdd in states:
+        qn, qdn, qddn = (np.asarray(x) for x in (q, qd, qdd))
+        tau_pin = pin.rnea(model, data, qn, qdn, qddn) + np.asarray(eta) * qdn
+        tau_ref = dyn.rnea(pf, q, qd, qdd)
+        tau_g = dyn.rnea(params, q, qd, jnp.zeros(7), gravity=g, friction=False)
+        for what, (tau, tau_g_new) in (
+            ("constant", constant(q, qd, qdd)),
+            ("traced", traced(pf, q, qd, qdd)),
+        ):
+            _close(tau, tau_pin, what=f"rnea_links ({what} parameters) vs Pinocchio")
+            _close(tau, tau_ref, what=f"rnea_links ({what} parameters) vs dynamics.rnea")
+            _close(tau_g_new, tau_g, what=f"rnea_links ({what}), other gravity, no friction")
+    # the constants fold: fewer operations than with the same parameters traced
+    q, qd, qdd = states[0]
+    n_constant = len(jax.make_jaxpr(lambda *x: both(pf, *x))(q, qd, qdd).eqns)
+    n_traced = len(jax.make_jaxpr(both)(pf, q, qd, qdd).eqns)
+    assert n_constant < 0.7 * n_traced, (n_constant, n_traced)
+
+
+def test_grad_of_the_link_frame_rnea_matches_central_differences(params, states):
+    q, qd, qdd = states[0]
+    w = jnp.linspace(-1.0, 1.0, 7)
+
+    def scalar(x):  # x = [q; qd]
+        tau = jnp.stack(sk.rnea_links(params, x[:7], x[7:], qdd))
+        return jnp.dot(w, tau) + 0.01 * jnp.sum(tau**2)
+
+    x = jnp.concatenate([q, qd])
+    # without multi-output fusion (on in this suite's process, conftest): with it, XLA took more
+    # than 2 minutes to compile this gradient (the same for `rnea` on a `chain`), 1.7 s without
+    grad = np.asarray(jax.jit(jax.grad(scalar), compiler_options=SINGLE_LOOPS)(x))
+    h = 1e-6
+    fd = np.asarray(
+        jax.jit(jax.vmap(lambda e: (scalar(x + e) - scalar(x - e)) / (2 * h)))(h * jnp.eye(14))
+    )
+    scale = max(np.abs(grad).max(), 1.0)
+    np.testing.assert_allclose(grad, fd, atol=1e-6 * scale)
+    assert np.abs(grad).max() > 1.0  # a non-trivial gradient
 
 
 def test_ldl_solve_equals_a_dense_solve(rng):

@@ -442,7 +442,10 @@ def main(argv=None) -> int:
     p = sub.add_parser("bench", help="throughputs side by side (see rcm_jax.apps.bench.suite)")
     p.add_argument(
         "--parts",
-        default="rollout,grad,memory,kernels,profile,rollout-profile,step-cost,reference,compile",
+        default=(
+            "rollout,grad,memory,kernels,profile,rollout-profile,step-cost,reference,compile,"
+            "mjx-impl"
+        ),
     )
     p.add_argument("--backends", default="model,mjx")
     p.add_argument("--sizes", default="1,64,1024", help="batch sizes of the model backend")
@@ -451,7 +454,16 @@ def main(argv=None) -> int:
     p.add_argument("--grad-backends", default=None, help="backends of grad/memory (--backends)")
     p.add_argument("--grad-sizes", default="64", help="batch sizes of the gradient part")
     p.add_argument("--grad-duration", type=float, default=1.0, help="simulated s per gradient")
-    p.add_argument("--remat", default="step", help="checkpointing of the gradient: step,sample")
+    p.add_argument(
+        "--remat", default="step", help="checkpointing of the gradient: step,sample,none"
+    )
+    p.add_argument(
+        "--grad-steps",
+        default="reference,fast",
+        help="steps of the gradient part (fast: the fast path, batches >= 64)",
+    )
+    p.add_argument("--impl-sizes", default="64", help="batch sizes of the mjx-impl part")
+    p.add_argument("--impl-steps", type=int, default=100, help="MJX steps of the mjx-impl part")
     p.add_argument("--mem-batch", type=int, default=1024, help="batch of the memory part")
     p.add_argument("--mem-duration", type=float, default=10.0, help="s of the memory part")
     p.add_argument("--kernel-sizes", default="1024", help="batch sizes of the kernel part")

@@ -21,34 +21,70 @@ kernel here against them (and so against Pinocchio and MuJoCo C) in float64.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from rcm_jax.core.params import ArmParams
 
 # --- 3-vectors as tuples of scalars ----------------------------------------------------------
 
 
+def _mul(a, b):
+    """a * b, where a Python float 0 or +-1 (a trace-time constant, `rnea_links`) folds away."""
+    if isinstance(a, float):
+        a, b = b, a
+    if isinstance(b, float):
+        if b == 0.0:
+            return 0.0
+        if b == 1.0:
+            return a
+        if b == -1.0:
+            return -a
+    return a * b
+
+
+def _add(a, b):
+    if isinstance(a, float) and a == 0.0:
+        return b
+    if isinstance(b, float) and b == 0.0:
+        return a
+    return a + b
+
+
+def _sub(a, b):
+    if isinstance(b, float) and b == 0.0:
+        return a
+    if isinstance(a, float) and a == 0.0:
+        return -b
+    return a - b
+
+
 def add(a, b):
-    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+    return (_add(a[0], b[0]), _add(a[1], b[1]), _add(a[2], b[2]))
 
 
 def sub(a, b):
-    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+    return (_sub(a[0], b[0]), _sub(a[1], b[1]), _sub(a[2], b[2]))
 
 
 def scale(s, a):
-    return (s * a[0], s * a[1], s * a[2])
+    return (_mul(s, a[0]), _mul(s, a[1]), _mul(s, a[2]))
 
 
 def dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    return _add(_add(_mul(a[0], b[0]), _mul(a[1], b[1])), _mul(a[2], b[2]))
 
 
 def cross(a, b):
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+    return (
+        _sub(_mul(a[1], b[2]), _mul(a[2], b[1])),
+        _sub(_mul(a[2], b[0]), _mul(a[0], b[2])),
+        _sub(_mul(a[0], b[1]), _mul(a[1], b[0])),
+    )
 
 
 def rotate(R, v):
@@ -69,11 +105,7 @@ def vec(x) -> tuple:
 def sym_apply(S, v):
     """S v for a symmetric 3x3 S given as (xx, yy, zz, xy, xz, yz)."""
     xx, yy, zz, xy, xz, yz = S
-    return (
-        xx * v[0] + xy * v[1] + xz * v[2],
-        xy * v[0] + yy * v[1] + yz * v[2],
-        xz * v[0] + yz * v[1] + zz * v[2],
-    )
+    return (dot((xx, xy, xz), v), dot((xy, yy, yz), v), dot((xz, yz, zz), v))
 
 
 def stack3(v) -> jax.Array:
@@ -247,6 +279,102 @@ def rnea(params: ArmParams, ch: Chain, qd, qdd, gravity=None, friction: bool = T
         tau[i] = dot(n, ch.axes[i])
         if friction:
             tau[i] = tau[i] + params.viscous_friction[i] * qd[i]
+    return tuple(tau)
+
+
+def _constants(x):
+    """x as a NumPy array where it is concrete (a parameter the trace closes over), else None
+    (a traced parameter: a vmapped or differentiated parameter set)."""
+    return None if isinstance(x, jax.core.Tracer) else np.asarray(x)
+
+
+def _snapped(v: float) -> float:
+    """v, or 0 / +-1 where it is one to rounding (cos and sin of the DH twists +-pi/2, 0)."""
+    for t in (0.0, 1.0, -1.0):
+        if abs(v - t) < 1e-12:
+            return t
+    return v
+
+
+def rnea_links(params: ArmParams, q, qd, qdd=None, gravity=None, friction: bool = True) -> tuple:
+    """Inverse dynamics from q alone (as `rcm_jax.core.dynamics.rnea`): 7 joint torques (N*m).
+
+    The batched inverse dynamics: the recursion runs in the link frames (Luh, Walker and Paul),
+    where each link's centre of mass, inertia and DH offset are constants, and a joint's rotation
+    is `Rz(q_i) Rx(alpha_i)` written out; no kinematics pass (`chain`) is needed. Where the
+    parameters are concrete (closed over by the trace, as `rcm_jax.lwr4plus()`), they enter as
+    Python floats, and the products with their zeros and +-1 (the twists +-pi/2, the offsets
+    a = 0, ...) fold away when the function is traced: about half the arithmetic of `rnea` on a
+    `chain`, whose base-frame formulas serve a step that needs the pass anyway. Traced
+    parameters take the same formulas with every product kept. Vmap it batch-last as the
+    other kernels here; `rcm-jax bench` compares it with Pinocchio's `rneaInParallel`.
+
+    q, qd: (7,) or 7 scalars; qdd None for zero. gravity: (3,) base frame, None for
+    `params.gravity_base`."""
+    fields = ("alpha", "a", "d", "mass", "com", "inertia", "viscous_friction")
+    known = {name: _constants(getattr(params, name)) for name in fields}
+
+    def get(name, *index):
+        c = known[name]
+        return getattr(params, name)[index] if c is None else float(c[index])
+
+    def twist(i):
+        c = known["alpha"]
+        if c is None:
+            return jnp.cos(params.alpha[i]), jnp.sin(params.alpha[i])
+        return _snapped(math.cos(float(c[i]))), _snapped(math.sin(float(c[i])))
+
+    if gravity is None:
+        T, g_w = _constants(params.T_world_base), _constants(params.gravity_world)
+        gravity = params.gravity_base if T is None or g_w is None else T[:3, :3].T @ g_w
+    g = _constants(gravity)
+    g = vec(gravity) if g is None else tuple(float(x) for x in g)
+    cq, sq = jnp.cos(q), jnp.sin(q)
+    zero = (0.0, 0.0, 0.0)
+    w, wd, acc = zero, zero, scale(-1.0, g)  # the base's acceleration -g carries gravity
+    links = []
+    for i in range(7):
+        c, s = cq[i], sq[i]
+        ca, sa = twist(i)
+
+        def to_link(v, c=c, s=s, ca=ca, sa=sa):  # R_i^T v = Rx(alpha)^T Rz(q)^T v
+            u0 = _add(_mul(c, v[0]), _mul(s, v[1]))
+            u1 = _sub(_mul(c, v[1]), _mul(s, v[0]))
+            return (u0, _add(_mul(ca, u1), _mul(sa, v[2])), _sub(_mul(ca, v[2]), _mul(sa, u1)))
+
+        # in frame i-1: wd + qdd z + qd (w x z) with z = (0, 0, 1), w x z = (w_y, -w_x, 0)
+        wd_z = wd[2] if qdd is None else _add(wd[2], qdd[i])
+        wd = to_link((_add(wd[0], _mul(qd[i], w[1])), _sub(wd[1], _mul(qd[i], w[0])), wd_z))
+        w = to_link((w[0], w[1], _add(w[2], qd[i])))
+        d = get("d", i)
+        p = (get("a", i), _mul(d, sa), _mul(d, ca))  # o_{i-1} -> o_i in frame i
+        acc = add(add(to_link(acc), cross(wd, p)), cross(w, cross(w, p)))
+        rc = tuple(get("com", i, k) for k in range(3))
+        a_c = add(add(acc, cross(wd, rc)), cross(w, cross(w, rc)))
+        idx = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+        inertia = tuple(get("inertia", i, a, b) for a, b in idx)
+        force = scale(get("mass", i), a_c)
+        moment = add(sym_apply(inertia, wd), cross(w, sym_apply(inertia, w)))
+        links.append((c, s, ca, sa, p, rc, force, moment))
+    f, n = zero, zero
+    tau = [None] * 7
+    for i in reversed(range(7)):
+        _, _, ca, sa, p, rc, force, moment = links[i]
+        if i < 6:  # the child's f and n into frame i: R_{i+1} v = Rz(q) Rx(alpha) v
+            c1, s1, ca1, sa1 = links[i + 1][:4]
+
+            def to_parent(v, c=c1, s=s1, ca=ca1, sa=sa1):
+                u1 = _sub(_mul(ca, v[1]), _mul(sa, v[2]))
+                u2 = _add(_mul(sa, v[1]), _mul(ca, v[2]))
+                return (_sub(_mul(c, v[0]), _mul(s, u1)), _add(_mul(s, v[0]), _mul(c, u1)), u2)
+
+            f, n = to_parent(f), to_parent(n)
+        f = add(f, force)
+        n = add(add(add(n, cross(p, f)), cross(rc, force)), moment)
+        t = _add(_mul(n[1], sa), _mul(n[2], ca))  # n . z_{i-1}, z_{i-1} = (0, sa, ca) here
+        if friction:
+            t = _add(t, _mul(get("viscous_friction", i), qd[i]))
+        tau[i] = t + 0.0 * cq[i] if isinstance(t, float) else t
     return tuple(tau)
 
 

@@ -28,13 +28,20 @@ KERNELS = {
     "crba_scalar": ("mass_matrix", "scalar CRBA"),
     "rnea_scalar_loops": ("rnea", "scalar RNEA, one loop per output"),
     "crba_scalar_loops": ("mass_matrix", "scalar CRBA, one loop per output"),
+    "rnea_links": ("rnea", "scalar RNEA in link frames"),
 }
 # kernels of `rcm_jax.core.scalar`, the fast path's: vmapped with the batch axis last (states
 # (7, n)), each scalar of their formulas one contiguous row of the batch. They return what the
 # fast step consumes, one (n,) row per scalar (tau: 7 rows; B: 7 x 7 rows), not one stacked
 # array: XLA's CPU backend fuses a stack of rows into one loop that recomputes each row's whole
 # expression (the scalar CRBA stacked to (7, 7, n) ran at 1.6e5 calls/s, as rows 1.2e6).
-BATCH_LAST = ("rnea_scalar", "crba_scalar", "rnea_scalar_loops", "crba_scalar_loops")
+BATCH_LAST = (
+    "rnea_scalar",
+    "crba_scalar",
+    "rnea_scalar_loops",
+    "crba_scalar_loops",
+    "rnea_links",
+)
 # the same kernels compiled without the multi-output fusion that `rcm_jax.configure_xla_cpu`
 # turns on for the closed loop (XLA's backend options of this compile only, replacing the
 # process's): each output becomes one loop over the batch that recomputes what it reads, where
@@ -72,6 +79,7 @@ def kernel_fns(params: ArmParams) -> dict:
         "observer_step": observer_step,
         "rnea_scalar": lambda q, qd, qdd: sk.rnea(params, sk.chain(params, q), qd, qdd),
         "crba_scalar": lambda q, qd, qdd: sk.crba(params, sk.chain(params, q)),
+        "rnea_links": lambda q, qd, qdd: sk.rnea_links(params, q, qd, qdd),
     }
     # the same functions, compiled with other options (`kernel_program`)
     fns.update({f"{name}_loops": fns[name] for name in ("rnea_scalar", "crba_scalar")})

@@ -141,6 +141,7 @@ def targets(sections: dict) -> list[str]:
             f"- time to first result, {c['rollout']}: {c['first_result_s']:.3g} s "
             f"(CPU target <= {goal:g} s: {'met' if c['first_result_s'] <= goal else 'MISSED'})"
         )
+    out += _mjx_impl_lines(sections.get("mjx impl", []))
     out += _fast_path_targets(roll, best_ref, sections.get("step cost", []), gpu)
     steps = sections.get("step cost", [])
     for backend in dict.fromkeys(r["backend"] for r in steps):
@@ -162,6 +163,30 @@ def targets(sections: dict) -> list[str]:
                 + "; ".join(parts)
             )
     return out or ["- no targets apply to the parts run"]
+
+
+def _mjx_impl_lines(rows) -> list[str]:
+    """MJX's warp implementation against its JAX one, batch by batch: the `mjx` backend would
+    keep warp only if it is faster and its gradient runs."""
+    out = []
+    for n in dict.fromkeys(r["batch"] for r in rows):
+        by = {r["impl"]: r for r in rows if r["batch"] == n}
+        jax_row, warp = by.get("jax"), by.get("warp")
+        if jax_row is None or warp is None:
+            continue
+        if "steps_per_s" not in warp or "steps_per_s" not in jax_row:
+            why = warp.get("error") or jax_row.get("error")
+            out.append(f"- MJX impl warp, batch {n}: not measured ({why})")
+            continue
+        ratio = warp["steps_per_s"] / jax_row["steps_per_s"]
+        keep = ratio > 1 and warp.get("grad") == "ok"
+        out.append(
+            f"- MJX impl warp, batch {n}: {warp['steps_per_s']:.3g} steps/s, {ratio:.3g} x "
+            f"impl jax ({jax_row['steps_per_s']:.3g}); qpos within {warp['max_dq_vs_jax']:.2g} "
+            f"rad of jax's; gradient: {warp.get('grad')}; the mjx backend "
+            f"{'could take it' if keep else 'keeps impl jax'}"
+        )
+    return out
 
 
 LOG_EVERY = 10  # the bench members log every 10th step (`thesis_members`)

@@ -47,6 +47,10 @@ def rollout_throughput(
     )
 
 
+# --remat names: the rollout's checkpointing (`sim.rollout`), "none" for none
+REMATS = {"step": "step", "sample": "sample", "none": False}
+
+
 def gradient_throughput(
     backend: str,
     n: int,
@@ -62,7 +66,7 @@ def gradient_throughput(
     With run=False the program is only compiled: its memory is XLA's buffer assignment
     (arguments + outputs + temporaries), exact for this backend without running it."""
     batch = thesis_members(n, duration, backend)
-    loss = tune.make_loss(lwr4plus(), tune.LossWeights(), batch, remat=remat, fast=fast)
+    loss = tune.make_loss(lwr4plus(), tune.LossWeights(), batch, remat=REMATS[remat], fast=fast)
     theta = tune.init(jax.tree_util.tree_map(lambda x: x[0], batch), ("K_rcm", "K_t", "K_0"))
     t0 = time.perf_counter()
     compiled = jax.jit(jax.value_and_grad(loss, has_aux=True)).lower(theta, batch).compile()

@@ -19,6 +19,8 @@ reported as such), with its batch size, dtype and device. Parts:
             (the "why" of the rollout rows)
   step-cost XLA's flops and bytes per member of one control step, as traced and as compiled,
             of this checkout and (`--baseline-rev`) of an older git revision, in one run
+  mjx-impl  MJX's own step under impl="jax" and impl="warp" (`mjx_impl`): steps/s, agreement,
+            whether the gradient runs
 
 An env-step is one member advanced by one control period (1 ms), whatever the substeps. The rows
 come from `rollouts`, `kernels`, `reference`, `profiling` and `compile_time`; the report and its
@@ -30,11 +32,12 @@ from __future__ import annotations
 from rcm_jax.apps.bench.compile_time import time_to_first_result
 from rcm_jax.apps.bench.host import cpu_count
 from rcm_jax.apps.bench.kernels import KERNELS, kernel_throughput
+from rcm_jax.apps.bench.mjx_impl import mjx_impl_rows
 from rcm_jax.apps.bench.profiling import kernel_profile, rollout_profile
 from rcm_jax.apps.bench.reference.kernels import kernel_references
 from rcm_jax.apps.bench.reference.run import reference_throughput
 from rcm_jax.apps.bench.report import device_line, format_table, targets
-from rcm_jax.apps.bench.rollouts import gradient_throughput, rollout_throughput
+from rcm_jax.apps.bench.rollouts import REMATS, gradient_throughput, rollout_throughput
 from rcm_jax.apps.bench.step_cost import step_cost
 from rcm_jax.loop.fast_step import FAST_MIN_BATCH
 
@@ -48,6 +51,7 @@ PARTS = (
     "profile",
     "rollout-profile",
     "step-cost",
+    "mjx-impl",
 )
 
 
@@ -99,17 +103,26 @@ def run_bench(args, log=print, partial=None) -> list[str]:
                 if b == "model" and n >= FAST_MIN_BATCH:  # the reference step side by side
                     add("rollout", rollout_throughput(b, n, args.duration, args.repeats, False))
     grad_backends = [b for b in (args.grad_backends or args.backends).split(",") if b]
+    remats = [r for r in args.remat.split(",") if r]
+    for r in remats:
+        if r not in REMATS:
+            raise ValueError(f"--remat: unknown {r!r}; expected from {list(REMATS)}")
+    grad_steps = [s for s in getattr(args, "grad_steps", "reference,fast").split(",") if s]
+    for s in grad_steps:
+        if s not in ("reference", "fast"):
+            raise ValueError(f"--grad-steps: unknown {s!r}; expected reference, fast")
     if "grad" in parts:
         for b in grad_backends:
             for n in _ints(args.grad_sizes, "--grad-sizes"):
-                for remat in args.remat.split(","):
-                    add(
-                        "grad",
-                        gradient_throughput(
-                            b, n, args.grad_duration, max(1, args.repeats - 1), remat
-                        ),
-                    )
-                    if b == "model" and n >= FAST_MIN_BATCH:
+                for remat in remats:
+                    if "reference" in grad_steps:
+                        add(
+                            "grad",
+                            gradient_throughput(
+                                b, n, args.grad_duration, max(1, args.repeats - 1), remat
+                            ),
+                        )
+                    if "fast" in grad_steps and b == "model" and n >= FAST_MIN_BATCH:
                         add(
                             "grad",
                             gradient_throughput(
@@ -118,7 +131,7 @@ def run_bench(args, log=print, partial=None) -> list[str]:
                         )
     if "memory" in parts:
         for b in grad_backends:
-            for remat in args.remat.split(","):
+            for remat in remats:
                 add(
                     "memory",
                     gradient_throughput(
@@ -156,6 +169,10 @@ def run_bench(args, log=print, partial=None) -> list[str]:
         baseline = {k: getattr(args, k, None) for k in ("baseline_rev", "baseline_src")}
         for row in step_cost(backends, n, **baseline, fast=True):
             add("step cost", row)
+    if "mjx-impl" in parts:
+        for n in _ints(args.impl_sizes, "--impl-sizes"):
+            for row in mjx_impl_rows(n, args.impl_steps, args.repeats):
+                add("mjx impl", row)
     if "compile" in parts:
         for row in time_to_first_result():
             add("compile", row)
