@@ -345,3 +345,48 @@ def test_step_cost_of_an_older_revision_is_measured_on_that_revision(step_cost_r
     assert old["traced_sine_ops"] > new["traced_sine_ops"]
     assert old["traced_flops_per_member"] > new["traced_flops_per_member"]
     assert old["in_scan_flops_per_member"] > new["in_scan_flops_per_member"]
+
+
+def test_mjx_impl_rows_check_each_implementation_against_mujoco_c():
+    """The part's rows: impl jax steps as MuJoCo C does (float32 against float64, 2 steps);
+    impl warp either does the same or says why it has no figures (not installed, no device).
+    Without the gradient check (a minute's compile here; the mjx backend's gradients have
+    their own tests)."""
+    from rcm_jax.apps.bench.mjx_impl import mjx_impl_rows
+
+    rows = {r["impl"]: r for r in mjx_impl_rows(2, 2, repeats=1, grad=False)}
+    jax_row = rows["jax"]
+    assert jax_row["max_dq_vs_mujoco_c"] < 1e-4 and jax_row["max_dq_vs_jax"] == 0.0
+    assert jax_row["steps_per_s"] > 0 and "grad" not in jax_row
+    warp = rows["warp"]
+    if "error" in warp:
+        assert "warp" in warp["error"].lower(), warp["error"]
+    else:
+        assert warp["max_dq_vs_mujoco_c"] < 1e-4 and warp["max_dq_vs_jax"] < 1e-4
+
+
+def test_mjx_impl_verdict_keeps_warp_only_if_faster_with_a_gradient():
+    from rcm_jax.apps.bench.report import _mjx_impl_lines
+
+    def rows(speed, grad):
+        base = dict(batch=8, max_dq_vs_jax=0.0, max_dq_vs_mujoco_c=1e-6)
+        return [
+            dict(base, impl="jax", steps_per_s=100.0, grad="ok"),
+            dict(base, impl="warp", steps_per_s=speed, grad=grad),
+        ]
+
+    assert "could take it" in _mjx_impl_lines(rows(200.0, "ok"))[0]
+    assert "keeps impl jax" in _mjx_impl_lines(rows(200.0, "ValueError: no VJP"))[0]
+    assert "keeps impl jax" in _mjx_impl_lines(rows(50.0, "ok"))[0]
+    failed = [dict(impl="jax", batch=8, steps_per_s=1.0), dict(impl="warp", batch=8, error="x")]
+    assert "not measured (x)" in _mjx_impl_lines(failed)[0]
+
+
+@pytest.mark.parametrize(
+    ("flag", "value"), [("--remat", "stepwise"), ("--grad-steps", "fast,slow")]
+)
+def test_bench_names_an_unknown_remat_or_gradient_step(flag, value, capsys):
+    code = main(["bench", "--parts", "grad", "--grad-sizes", "2", flag, value])
+    assert code != 0
+    err = capsys.readouterr().err
+    assert flag in err and repr(value.split(",")[-1]) in err

@@ -24,6 +24,7 @@ from rcm_jax.apps.bench.reference.data import random_states
 from rcm_jax.apps.bench.timing import timed
 
 IMPLS = ("jax", "warp")
+C_MEMBERS = 16  # members also stepped by MuJoCo C in float64, the rows' oracle
 
 
 def _rollout(impl: str, steps: int):
@@ -48,6 +49,24 @@ def _rollout(impl: str, steps: int):
     return rollout
 
 
+def _mujoco_c(q, qd, tau, steps: int) -> np.ndarray:
+    """Final qpos (k, 7) of `steps` `mj_step` calls of MuJoCo C (float64) from each state."""
+    import mujoco
+
+    from rcm_jax.loop.mjcf import load_model
+
+    m = load_model(constraint_free=True)
+    d = mujoco.MjData(m)
+    out = []
+    for k in range(len(q)):
+        mujoco.mj_resetData(m, d)
+        d.qpos[:], d.qvel[:], d.ctrl[:] = q[k], qd[k], tau[k]
+        for _ in range(steps):
+            mujoco.mj_step(m, d)
+        out.append(d.qpos.copy())
+    return np.array(out)
+
+
 def _short(e: BaseException) -> str:
     """The error's type and first sentence, on one line."""
     text = " ".join(str(e).split()).split(". ")[0]
@@ -55,14 +74,20 @@ def _short(e: BaseException) -> str:
 
 
 def mjx_impl_rows(
-    n: int, steps: int, repeats: int = 3, impls=IMPLS, dtype=jnp.float32
+    n: int, steps: int, repeats: int = 3, impls=IMPLS, dtype=jnp.float32, grad: bool = True
 ) -> list[dict]:
     """One row per implementation: MJX steps/s of `n` members over `steps` steps, compile
-    time, the largest |qpos| difference from `impl="jax"` on the same inputs, and whether its
-    gradient runs ("ok" or the error)."""
+    time, the largest |qpos| difference (rad) from `impl="jax"` on the same inputs and from
+    MuJoCo C in float64 on the first `C_MEMBERS`, and whether its gradient runs ("ok" or the
+    error; `grad=False` skips that check, a compile of a minute for impl jax on a 2-core
+    CPU). Random states and torques: over 100 steps float32 rounding alone grows to about
+    1e-3 rad in some members, in both implementations alike."""
     q, qd, _ = random_states(n, seed=3)
+    qd = qd * 0.1
     tau = np.random.default_rng(4).uniform(-5.0, 5.0, (n, 7))
-    args = tuple(jnp.asarray(x, dtype) for x in (q, qd * 0.1, tau))
+    args = tuple(jnp.asarray(x, dtype) for x in (q, qd, tau))
+    k = min(n, C_MEMBERS)
+    q_c = _mujoco_c(q[:k], qd[:k], tau[:k], steps)
     rows, q_jax = [], None
     for impl in impls:
         row = dict(part="mjx-impl", impl=impl, batch=n, steps=steps, dtype=str(jnp.dtype(dtype)))
@@ -81,10 +106,16 @@ def mjx_impl_rows(
             run_s=run_s,
             steps_per_s=n * steps / run_s,
             max_dq_vs_jax=None if q_jax is None else float(np.max(np.abs(out - q_jax))),
+            max_dq_vs_mujoco_c=float(np.max(np.abs(out[:k] - q_c))),
         )
+        if not grad:
+            rows.append(row)
+            continue
         try:
-            grad = jax.jit(jax.grad(lambda t, f=rollout: jnp.sum(f(args[0], args[1], t, 2) ** 2)))
-            g = np.asarray(grad(args[2]))
+            grad_fn = jax.jit(
+                jax.grad(lambda t, f=rollout: jnp.sum(f(args[0], args[1], t, 2) ** 2))
+            )
+            g = np.asarray(grad_fn(args[2]))
             row["grad"] = "ok" if np.all(np.isfinite(g)) else "not finite"
         except Exception as e:  # noqa: BLE001 - a gradient the implementation does not define
             row["grad"] = _short(e)

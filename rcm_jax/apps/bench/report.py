@@ -183,7 +183,8 @@ def _mjx_impl_lines(rows) -> list[str]:
         out.append(
             f"- MJX impl warp, batch {n}: {warp['steps_per_s']:.3g} steps/s, {ratio:.3g} x "
             f"impl jax ({jax_row['steps_per_s']:.3g}); qpos within {warp['max_dq_vs_jax']:.2g} "
-            f"rad of jax's; gradient: {warp.get('grad')}; the mjx backend "
+            f"rad of jax's, within {warp['max_dq_vs_mujoco_c']:.2g} rad of MuJoCo C (jax: "
+            f"{jax_row['max_dq_vs_mujoco_c']:.2g}); gradient: {warp.get('grad')}; the mjx backend "
             f"{'could take it' if keep else 'keeps impl jax'}"
         )
     return out
