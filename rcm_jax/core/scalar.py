@@ -296,6 +296,9 @@ def _snapped(v: float) -> float:
     return v
 
 
+_SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))  # (xx, yy, zz, xy, xz, yz)
+
+
 def rnea_links(params: ArmParams, q, qd, qdd=None, gravity=None, friction: bool = True) -> tuple:
     """Inverse dynamics from q alone (as `rcm_jax.core.dynamics.rnea`): 7 joint torques (N*m).
 
@@ -325,8 +328,8 @@ def rnea_links(params: ArmParams, q, qd, qdd=None, gravity=None, friction: bool 
         return _snapped(math.cos(float(c[i]))), _snapped(math.sin(float(c[i])))
 
     if gravity is None:
-        T, g_w = _constants(params.T_world_base), _constants(params.gravity_world)
-        gravity = params.gravity_base if T is None or g_w is None else T[:3, :3].T @ g_w
+        with jax.ensure_compile_time_eval():  # concrete where the parameters are
+            gravity = params.gravity_base
     g = _constants(gravity)
     g = vec(gravity) if g is None else tuple(float(x) for x in g)
     cq, sq = jnp.cos(q), jnp.sin(q)
@@ -351,8 +354,7 @@ def rnea_links(params: ArmParams, q, qd, qdd=None, gravity=None, friction: bool 
         acc = add(add(to_link(acc), cross(wd, p)), cross(w, cross(w, p)))
         rc = tuple(get("com", i, k) for k in range(3))
         a_c = add(add(acc, cross(wd, rc)), cross(w, cross(w, rc)))
-        idx = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-        inertia = tuple(get("inertia", i, a, b) for a, b in idx)
+        inertia = tuple(get("inertia", i, a, b) for a, b in _SYM)
         force = scale(get("mass", i), a_c)
         moment = add(sym_apply(inertia, wd), cross(w, sym_apply(inertia, w)))
         links.append((c, s, ca, sa, p, rc, force, moment))

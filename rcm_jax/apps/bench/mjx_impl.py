@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rcm_jax.apps.bench.reference.data import random_states
+from rcm_jax.apps.bench.reference.data import mjcf_model, random_states
 from rcm_jax.apps.bench.timing import timed
 
 IMPLS = ("jax", "warp")
@@ -31,9 +31,7 @@ def _rollout(impl: str, steps: int):
     """f(q, qd, tau) -> final qpos, each (batch, 7): `steps` MJX steps of each member."""
     from mujoco import mjx
 
-    from rcm_jax.loop.mjcf import load_model
-
-    m = load_model(constraint_free=True)
+    m = mjcf_model()
     model = mjx.put_model(m, impl=impl)
     # the warp implementation allocates its data from the MjModel, the JAX one from the model
     data0 = mjx.make_data(m if impl == "warp" else model, impl=impl)
@@ -53,9 +51,7 @@ def _mujoco_c(q, qd, tau, steps: int) -> np.ndarray:
     """Final qpos (k, 7) of `steps` `mj_step` calls of MuJoCo C (float64) from each state."""
     import mujoco
 
-    from rcm_jax.loop.mjcf import load_model
-
-    m = load_model(constraint_free=True)
+    m = mjcf_model()
     d = mujoco.MjData(m)
     out = []
     for k in range(len(q)):

@@ -107,7 +107,7 @@ def run_bench(args, log=print, partial=None) -> list[str]:
     for r in remats:
         if r not in REMATS:
             raise ValueError(f"--remat: unknown {r!r}; expected from {list(REMATS)}")
-    grad_steps = [s for s in getattr(args, "grad_steps", "reference,fast").split(",") if s]
+    grad_steps = [s for s in args.grad_steps.split(",") if s]
     for s in grad_steps:
         if s not in ("reference", "fast"):
             raise ValueError(f"--grad-steps: unknown {s!r}; expected reference, fast")
