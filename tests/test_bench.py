@@ -192,6 +192,25 @@ def test_fast_path_targets_use_the_rows_of_one_run():
     assert "the reference step: 3.12e+04 flops" in text and "not above it: MISSED" in text
 
 
+def test_gpu_target_line_names_a_run_of_the_reference_step_alone():
+    """The 1e8 target is the fast path's: a run that measured only the reference step at a
+    large batch (--rollout-steps reference) says so instead of judging the target."""
+    roll = dict(
+        part="rollout",
+        backend="model",
+        batch=65536,
+        steps=100,
+        compile_s=9.0,
+        env_steps_per_s=2.4e7,
+    )
+    text = "\n".join(bench.targets({"rollout": [dict(roll, step="reference")]}))
+    assert "the reference step only (2.4e+07 env-steps/s at 65536)" in text
+    assert "GPU target 1e+08" not in text
+    fast = dict(roll, step="fast (scalar, batch last)", env_steps_per_s=1.1e8)
+    text = "\n".join(bench.targets({"rollout": [dict(roll, step="reference"), fast]}))
+    assert "model closed loop, batch 65536: 1.1e+08 env-steps/s (GPU target 1e+08: met)" in text
+
+
 def test_random_states_lie_within_the_joint_limits():
     """rcm_jax and the references are timed on the same states (reference.random_states)."""
     from rcm_jax.apps.bench.reference import data
@@ -383,7 +402,8 @@ def test_mjx_impl_verdict_keeps_warp_only_if_faster_with_a_gradient():
 
 
 @pytest.mark.parametrize(
-    ("flag", "value"), [("--remat", "stepwise"), ("--grad-steps", "fast,slow")]
+    ("flag", "value"),
+    [("--remat", "stepwise"), ("--grad-steps", "fast,slow"), ("--rollout-steps", "quick")],
 )
 def test_bench_names_an_unknown_remat_or_gradient_step(flag, value, capsys):
     code = main(["bench", "--parts", "grad", "--grad-sizes", "2", flag, value])

@@ -212,3 +212,46 @@ def test_zero_stiffness_and_damping_switch_the_contact_off(rng):
         profiles.no_contact(p6 + 0.01), 0.5, p6, p7, rng.normal(size=3), rng.normal(size=3)
     )
     np.testing.assert_array_equal(f, np.zeros(3))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_profiles_from_host_values_equal_the_arrays_arithmetic_and_compile_nothing(dtype, caplog):
+    """Built from Python and NumPy values, a profile's leaves are formed on the host (no program
+    compiled and run for them), bit for bit as the same arithmetic on JAX arrays gives them;
+    from JAX arrays (or traced ones) they are that arithmetic."""
+    axis = [0.3, -0.4, 1.2]  # not normalised: the force is amplitude times it
+    with jax.log_compiles(True), caplog.at_level("DEBUG"):
+        host = [
+            profiles.sine(1.7, 0.45, axis, 0.2, dtype),
+            profiles.sine(1.7, 0.45, "y", 0.2, dtype),
+            profiles.breathing_heartbeat(2.1, 0.25, 0.35, 1.3, axis, 0.1, dtype),
+            profiles.ramp(0.8, 2.5, axis, 0.3, dtype),
+            profiles.constant(np.float64(3.3), np.asarray(axis), 0.0, dtype),
+        ]
+    assert not [r for r in caplog.records if "ompil" in r.getMessage()]
+    u = jnp.asarray(axis).astype(dtype)
+    want = {
+        "sine_amp": 1.7 * u,
+        "sine2_amp": 0.35 * u,
+        "ramp_rate": 0.8 * u,
+        "constant": np.float64(3.3) * u,
+    }
+    leaves = {
+        "sine_amp": host[0].sine_amp,
+        "sine2_amp": host[2].sine2_amp,
+        "ramp_rate": host[3].ramp_rate,
+        "constant": host[4].constant,
+    }
+    for name, leaf in leaves.items():
+        assert isinstance(leaf, jax.Array) and leaf.dtype == want[name].dtype, name
+        np.testing.assert_array_equal(np.asarray(leaf), np.asarray(want[name]), err_msg=name)
+    np.testing.assert_array_equal(np.asarray(host[1].sine_amp), np.array([0, 1.7, 0], dtype))
+    assert host[0].sine_hz.dtype == dtype and float(host[0].sine_hz) == float(dtype(0.45))
+    # JAX arrays, concrete or traced, take the arrays' arithmetic
+    amp = jnp.asarray(1.7, dtype)
+    np.testing.assert_array_equal(
+        np.asarray(profiles.sine(amp, 0.45, jnp.asarray(axis), 0.2, dtype).sine_amp),
+        np.asarray(amp * u),
+    )
+    traced = jax.jit(lambda a: profiles.sine(a, 0.45, axis, 0.2, dtype).sine_amp)(amp)
+    np.testing.assert_array_equal(np.asarray(traced), np.asarray(amp * u))

@@ -220,7 +220,7 @@ def lwr4plus() -> ArmParams:
     """The KUKA LWR 4+ parameters of the thesis (tables 2.1-2.3, eq. 5.8) as `ArmParams`
     (shapes and SI units in its docstring), in JAX's default float dtype."""
     p = load_params()
-    dtype = jnp.zeros(()).dtype  # float32 unless x64 is enabled
+    dtype = jax.dtypes.canonicalize_dtype(float)  # float32 unless x64 is enabled
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), p)
 
 

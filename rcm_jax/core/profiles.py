@@ -20,6 +20,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.typing import ArrayLike, DTypeLike
 
 DEFAULT_AMPLITUDES = dict(
@@ -98,18 +99,39 @@ def force_at(profile: ForceProfile, t: ArrayLike) -> jax.Array:
 def no_force(dtype: DTypeLike | None = None) -> ForceProfile:
     """The zero `ForceProfile`: every field 0 ((3,) N, N/s or () Hz, s leaves of `dtype`; None:
     JAX's default float); the other profiles start from it."""
-    dtype = dtype or jnp.zeros(()).dtype
-    z3, z = jnp.zeros(3, dtype), jnp.zeros((), dtype)
+    dtype = dtype or jax.dtypes.canonicalize_dtype(float)
+    # from NumPy arrays of the dtype: no program is compiled and run for them
+    z3, z = jnp.asarray(np.zeros(3, dtype), dtype), jnp.asarray(np.zeros((), dtype), dtype)
     return ForceProfile(z3, z3, z, z3, z, z3, z, z3, z, z)
 
 
-def _direction(axis: str | ArrayLike) -> jax.Array:
+def _leaf(x: ArrayLike, dtype) -> jax.Array:
+    """x as an array of `dtype`; a host value (Python, NumPy) is converted on the host, so that
+    no program is compiled and run for it (the same rounding)."""
+    if isinstance(x, jax.Array):
+        return jnp.asarray(x, dtype)
+    return jnp.asarray(np.asarray(x, dtype), dtype)
+
+
+def _direction(axis: str | ArrayLike, dtype) -> jax.Array | np.ndarray:
+    """The (3,) direction of `axis` in `dtype`: a host array unless `axis` is a JAX array."""
     if isinstance(axis, str):
         try:
-            return jnp.eye(3)["xyz".index(axis)]
+            return np.eye(3, dtype=dtype)["xyz".index(axis)]
         except ValueError:
             raise ValueError(f"axis: expected 'x', 'y' or 'z', got {axis!r}") from None
-    return jnp.asarray(axis)
+    if isinstance(axis, jax.Array):
+        return axis.astype(dtype)
+    axis = np.asarray(axis)  # JAX's canonical dtype first, as jnp.asarray(axis) would give
+    return axis.astype(jax.dtypes.canonicalize_dtype(axis.dtype)).astype(dtype)
+
+
+def _times(amplitude: ArrayLike, u) -> jax.Array:
+    """amplitude * u with JAX's promotion; on the host where both are host values."""
+    if isinstance(amplitude, jax.Array) or isinstance(u, jax.Array):
+        return amplitude * jnp.asarray(u)
+    dt = jnp.result_type(amplitude, u)
+    return jnp.asarray(np.asarray(amplitude, dt) * np.asarray(u, dt), dt)
 
 
 def constant(
@@ -125,8 +147,8 @@ def constant(
     Returns the `ForceProfile` (world frame, N).
     """
     p = no_force(dtype)
-    u = _direction(axis).astype(p.constant.dtype)
-    return dataclasses.replace(p, constant=amplitude * u, t_on=jnp.asarray(t_on, p.t_on.dtype))
+    u = _direction(axis, p.constant.dtype)
+    return dataclasses.replace(p, constant=_times(amplitude, u), t_on=_leaf(t_on, p.t_on.dtype))
 
 
 def square(
@@ -143,12 +165,12 @@ def square(
     Returns the `ForceProfile` (world frame, N).
     """
     p = no_force(dtype)
-    u = _direction(axis).astype(p.constant.dtype)
+    u = _direction(axis, p.constant.dtype)
     return dataclasses.replace(
         p,
-        square_amp=amplitude * u,
-        square_hz=jnp.asarray(hz, p.t_on.dtype),
-        t_on=jnp.asarray(t_on, p.t_on.dtype),
+        square_amp=_times(amplitude, u),
+        square_hz=_leaf(hz, p.t_on.dtype),
+        t_on=_leaf(t_on, p.t_on.dtype),
     )
 
 
@@ -167,12 +189,12 @@ def sine(
     Returns the `ForceProfile` (world frame, N).
     """
     p = no_force(dtype)
-    u = _direction(axis).astype(p.constant.dtype)
+    u = _direction(axis, p.constant.dtype)
     return dataclasses.replace(
         p,
-        sine_amp=amplitude * u,
-        sine_hz=jnp.asarray(hz, p.t_on.dtype),
-        t_on=jnp.asarray(t_on, p.t_on.dtype),
+        sine_amp=_times(amplitude, u),
+        sine_hz=_leaf(hz, p.t_on.dtype),
+        t_on=_leaf(t_on, p.t_on.dtype),
     )
 
 
@@ -193,9 +215,9 @@ def breathing_heartbeat(
     Returns the `ForceProfile` (world frame, N).
     """
     p = sine(breathing_amp, breathing_hz, axis, t_on, dtype)
-    u = _direction(axis).astype(p.constant.dtype)
+    u = _direction(axis, p.constant.dtype)
     return dataclasses.replace(
-        p, sine2_amp=heartbeat_amp * u, sine2_hz=jnp.asarray(heartbeat_hz, p.t_on.dtype)
+        p, sine2_amp=_times(heartbeat_amp, u), sine2_hz=_leaf(heartbeat_hz, p.t_on.dtype)
     )
 
 
@@ -214,12 +236,12 @@ def ramp(
     Returns the `ForceProfile` (world frame, N).
     """
     p = no_force(dtype)
-    u = _direction(axis).astype(p.constant.dtype)
+    u = _direction(axis, p.constant.dtype)
     return dataclasses.replace(
         p,
-        ramp_rate=rate * u,
-        ramp_duration=jnp.asarray(duration, p.t_on.dtype),
-        t_on=jnp.asarray(t_on, p.t_on.dtype),
+        ramp_rate=_times(rate, u),
+        ramp_duration=_leaf(duration, p.t_on.dtype),
+        t_on=_leaf(t_on, p.t_on.dtype),
     )
 
 
@@ -258,7 +280,7 @@ def no_contact(p_inc0: ArrayLike, dtype: DTypeLike | None = None) -> TrocarConta
 
     dtype: of the leaves (None: JAX's default float). Returns the `TrocarContact`.
     """
-    dtype = dtype or jnp.zeros(()).dtype
+    dtype = dtype or jax.dtypes.canonicalize_dtype(float)
     z = jnp.zeros((), dtype)
     return TrocarContact(z, z, jnp.asarray(p_inc0, dtype), jnp.zeros(3, dtype), z)
 

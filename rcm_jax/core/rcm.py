@@ -117,7 +117,7 @@ def thesis_gains(dtype: DTypeLike | None = None, K_range: float = 0.0) -> RCMGai
     `K_range = 0` 1/s by default; pass a positive value to enable the real one. dtype: of the
     leaves (None: JAX's default float).
     """
-    dtype = dtype or jnp.zeros(()).dtype
+    dtype = dtype or jax.dtypes.canonicalize_dtype(float)
 
     def f(x):
         return jnp.asarray(x, dtype)

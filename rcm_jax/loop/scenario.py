@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.typing import DTypeLike
 
@@ -190,10 +189,13 @@ def _lwr_geometry() -> _Geometry:
     to the micrometre, so that they (and the messages) do not depend on the precision the
     parameters were loaded in (float32: 0.3105 -> 0.31049999594688416)."""
     p = lwr4plus()
-    lengths = (p.T_world_base[2, 3], p.tool_offset, p.d[2] + p.d[4])
+    # NumPy copies: indexing the arrays themselves would compile a program per operation
+    T_world_base, d = np.asarray(p.T_world_base), np.asarray(p.d)
+    tool = np.asarray(p.flange_length) + np.asarray(p.tool_length)  # as p.tool_offset
+    lengths = (T_world_base[2, 3], tool, d[2] + d[4])
     limits = (
-        tuple(round(float(x), 6) for x in p.q_min),
-        tuple(round(float(x), 6) for x in p.q_max),
+        tuple(round(float(x), 6) for x in np.asarray(p.q_min)),
+        tuple(round(float(x), 6) for x in np.asarray(p.q_max)),
     )
     return _Geometry(*(round(float(x), 6) for x in lengths), *limits)
 
@@ -273,7 +275,7 @@ def scenario_from_config(cfg: dict, dtype: DTypeLike | None = None) -> Scenario:
     """Build a `Scenario` from a validated config (see `validate`); where each key lands is
     declared in `rcm_jax.loop.schema.FIELDS`. dtype: of the float leaves (None: JAX's
     default)."""
-    return Scenario(**schema.scenario_values(cfg, dtype or jnp.zeros(()).dtype))
+    return Scenario(**schema.scenario_values(cfg, dtype or jax.dtypes.canonicalize_dtype(float)))
 
 
 def make_scenario(

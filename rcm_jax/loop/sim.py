@@ -91,6 +91,9 @@ def rollout(
     horizon by one loop state per step instead of all the step's intermediates (`remat=True`
     or "step"). `remat="sample"` also checkpoints each logged sample (nested checkpointing):
     memory then grows by one state per logged sample, for one more forward pass in the gradient.
+    `remat="dots"` checkpoints each step as "step" but keeps the outputs of its matrix products
+    (`jax.checkpoint_policies.dots_saveable`): the gradient recomputes less of each step, for
+    more memory per step (XLA's buffers, 100 float32 steps: see `results/bench/cpu.md`).
 
     Args:
         models: the controller's arm, the simulated arm and its MJX model (`Models`; any
@@ -108,17 +111,27 @@ def rollout(
     )
 
 
+# `rollout`'s remat: the policy of the checkpoint around each step (None: keep only its inputs)
+REMAT_POLICIES = {
+    False: None,
+    True: None,
+    "step": None,
+    "sample": None,
+    "dots": jax.checkpoint_policies.dots_saveable,
+}
+
+
 def _scan_rollout(state, step_fn, sc: Scenario, progress: bool, remat: bool | str):
     """The scan of `rollout` over the samples of `sc` (its static fields: n_steps, log_every)
     from `state` with `step_fn(state, log, otherwise) -> (state, row)` (the row where `log`,
     else `otherwise`; see `step.logged_row`): one member, or a batch (`run_batch`)."""
-    if remat not in (False, True, "step", "sample"):
-        raise ValueError(f"remat: expected False, True, 'step' or 'sample', got {remat!r}")
+    if remat not in REMAT_POLICIES:
+        raise ValueError(f"remat: expected False, True, 'step', 'sample' or 'dots', got {remat!r}")
     if sc.n_steps % sc.log_every:
         raise ValueError(f"log_every ({sc.log_every}) must divide n_steps ({sc.n_steps})")
 
     if remat:
-        step_fn = jax.checkpoint(step_fn)
+        step_fn = jax.checkpoint(step_fn, policy=REMAT_POLICIES[remat])
 
     n_samples = sc.n_steps // sc.log_every
     every = max(1, n_samples // 50)
@@ -155,7 +168,7 @@ def _scan_rollout(state, step_fn, sc: Scenario, progress: bool, remat: bool | st
 def base_mjx_model():
     """The constraint-free MJX model of the packaged MJCF (impl='jax', differentiable), in the
     default float dtype of the caller (float64 under x64)."""
-    return base_mjx_model_of(str(jnp.zeros(()).dtype))
+    return base_mjx_model_of(str(jax.dtypes.canonicalize_dtype(float)))
 
 
 def _constant_cache(maxsize: int):
@@ -426,7 +439,7 @@ def inputs_for(sc: Scenario, params: ArmParams | None = None) -> SimInputs:
     `sc.backend == 'mjx'`, that arm's MJX model. Never a mixture of the caller's arm and the
     packaged MJCF."""
     if params is None:
-        nominal = default_params(str(jnp.zeros(()).dtype))
+        nominal = default_params(str(jax.dtypes.canonicalize_dtype(float)))
         return SimInputs(nominal, *simulated_arm(nominal, sc.backend, caller="inputs_for")[:2])
     arm = simulated_arm(params, sc.backend, caller="inputs_for")
     return SimInputs(params, arm.true, arm.mjx_base)

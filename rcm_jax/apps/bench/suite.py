@@ -65,6 +65,15 @@ def _ints(text: str, name: str) -> list[int]:
     return vals
 
 
+def _steps(text: str, name: str) -> list[str]:
+    """The steps named by a comma-separated flag: 'fast' (`rcm_jax.loop.fast_step`), 'reference'."""
+    steps = [s for s in text.split(",") if s]
+    for s in steps:
+        if s not in ("reference", "fast"):
+            raise ValueError(f"{name}: unknown {s!r}; expected reference, fast")
+    return steps
+
+
 def run_bench(args, log=print, partial=None) -> list[str]:
     """Run the requested parts; returns the report's lines (also printed as rows arrive).
 
@@ -96,21 +105,22 @@ def run_bench(args, log=print, partial=None) -> list[str]:
         if partial is not None:
             partial(report() + ["(incomplete: the run is still going or was cut short)", ""])
 
+    rollout_steps = _steps(args.rollout_steps, "--rollout-steps")
+    grad_steps = _steps(args.grad_steps, "--grad-steps")
     if "rollout" in parts:
         for b in backends:
             for n in _ints(args.sizes if b == "model" else args.mjx_sizes, "--sizes"):
-                add("rollout", rollout_throughput(b, n, args.duration, args.repeats))
-                if b == "model" and n >= FAST_MIN_BATCH:  # the reference step side by side
-                    add("rollout", rollout_throughput(b, n, args.duration, args.repeats, False))
+                if b != "model" or n < FAST_MIN_BATCH:  # one path: the reference step
+                    add("rollout", rollout_throughput(b, n, args.duration, args.repeats))
+                    continue
+                for step in rollout_steps:  # the fast and the reference step side by side
+                    fast = step == "fast"
+                    add("rollout", rollout_throughput(b, n, args.duration, args.repeats, fast))
     grad_backends = [b for b in (args.grad_backends or args.backends).split(",") if b]
     remats = [r for r in args.remat.split(",") if r]
     for r in remats:
         if r not in REMATS:
             raise ValueError(f"--remat: unknown {r!r}; expected from {list(REMATS)}")
-    grad_steps = [s for s in args.grad_steps.split(",") if s]
-    for s in grad_steps:
-        if s not in ("reference", "fast"):
-            raise ValueError(f"--grad-steps: unknown {s!r}; expected reference, fast")
     if "grad" in parts:
         for b in grad_backends:
             for n in _ints(args.grad_sizes, "--grad-sizes"):
