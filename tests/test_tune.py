@@ -660,9 +660,8 @@ def test_contact_with_zero_stiffness_exerts_no_force():
 
 @pytest.mark.slow
 def test_nested_checkpointing_gives_the_same_gradient():
-    """remat="sample" (checkpoint each logged sample around per-step checkpoints) and "dots"
-    (each step's matrix products kept) only trade memory for recomputation: their gradients
-    equal the one without checkpointing."""
+    """remat="sample" (checkpoint each logged sample around per-step checkpoints) only trades
+    memory for recomputation: its gradient equals the one without checkpointing."""
     sc = make_scenario(
         {
             "task": {"q0": list(Q_CONV)},
@@ -682,7 +681,5 @@ def test_nested_checkpointing_gives_the_same_gradient():
     g_nested = jax.jit(jax.grad(lambda k: loss(k, "sample")))(sc.K_0)
     assert np.max(np.abs(np.asarray(g_plain))) > 0
     np.testing.assert_allclose(np.asarray(g_nested), np.asarray(g_plain), rtol=1e-10, atol=1e-14)
-    g_dots = jax.jit(jax.grad(lambda k: loss(k, "dots")))(sc.K_0)
-    np.testing.assert_allclose(np.asarray(g_dots), np.asarray(g_plain), rtol=1e-10, atol=1e-14)
     with pytest.raises(ValueError, match="remat: expected"):
         sim.rollout(sim.models_for(*inputs, sc), sc, remat="every")

@@ -455,7 +455,7 @@ def main(argv=None) -> int:
     p.add_argument("--grad-sizes", default="64", help="batch sizes of the gradient part")
     p.add_argument("--grad-duration", type=float, default=1.0, help="simulated s per gradient")
     p.add_argument(
-        "--remat", default="step", help="checkpointing of the gradient: step,sample,dots,none"
+        "--remat", default="step", help="checkpointing of the gradient: step,sample,none"
     )
     p.add_argument(
         "--rollout-steps",

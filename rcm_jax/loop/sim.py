@@ -91,9 +91,9 @@ def rollout(
     horizon by one loop state per step instead of all the step's intermediates (`remat=True`
     or "step"). `remat="sample"` also checkpoints each logged sample (nested checkpointing):
     memory then grows by one state per logged sample, for one more forward pass in the gradient.
-    `remat="dots"` checkpoints each step as "step" but keeps the outputs of its matrix products
-    (`jax.checkpoint_policies.dots_saveable`): the gradient recomputes less of each step, for
-    more memory per step (XLA's buffers, 100 float32 steps: see `results/bench/cpu.md`).
+    (A policy that also keeps each step's matrix products, `jax.checkpoint_policies.
+    dots_saveable`, recomputes less but ran slower on the CPU and on an H100, for 20x the
+    memory: `results/bench/gpu.md`, report S.)
 
     Args:
         models: the controller's arm, the simulated arm and its MJX model (`Models`; any
@@ -111,27 +111,17 @@ def rollout(
     )
 
 
-# `rollout`'s remat: the policy of the checkpoint around each step (None: keep only its inputs)
-REMAT_POLICIES = {
-    False: None,
-    True: None,
-    "step": None,
-    "sample": None,
-    "dots": jax.checkpoint_policies.dots_saveable,
-}
-
-
 def _scan_rollout(state, step_fn, sc: Scenario, progress: bool, remat: bool | str):
     """The scan of `rollout` over the samples of `sc` (its static fields: n_steps, log_every)
     from `state` with `step_fn(state, log, otherwise) -> (state, row)` (the row where `log`,
     else `otherwise`; see `step.logged_row`): one member, or a batch (`run_batch`)."""
-    if remat not in REMAT_POLICIES:
-        raise ValueError(f"remat: expected False, True, 'step', 'sample' or 'dots', got {remat!r}")
+    if remat not in (False, True, "step", "sample"):
+        raise ValueError(f"remat: expected False, True, 'step' or 'sample', got {remat!r}")
     if sc.n_steps % sc.log_every:
         raise ValueError(f"log_every ({sc.log_every}) must divide n_steps ({sc.n_steps})")
 
     if remat:
-        step_fn = jax.checkpoint(step_fn, policy=REMAT_POLICIES[remat])
+        step_fn = jax.checkpoint(step_fn)
 
     n_samples = sc.n_steps // sc.log_every
     every = max(1, n_samples // 50)

@@ -48,7 +48,7 @@ def rollout_throughput(
 
 
 # --remat names: the rollout's checkpointing (`sim.rollout`), "none" for none
-REMATS = {"step": "step", "sample": "sample", "dots": "dots", "none": False}
+REMATS = {"step": "step", "sample": "sample", "none": False}
 
 
 def gradient_throughput(

@@ -218,8 +218,7 @@ def make_loss(
     `batch` a `Scenario` whose leaves carry a leading (B,) axis.
 
     `remat` is passed to `sim.rollout` ("step": one loop state kept per control step; "sample":
-    one per logged sample, for one more forward pass; "dots": one state and the step's matrix
-    products per step, less recomputation for more memory). `fast`: differentiate the fast path of
+    one per logged sample, for one more forward pass). `fast`: differentiate the fast path of
     batched rollouts (`sim.run_batch(fast=True)`, backend 'model': the scalar step with the batch
     axis last; equal to the reference step to rounding, faster on large batches, much longer to
     compile) instead of the vmapped reference rollout."""
