@@ -176,8 +176,11 @@ def test_momentum_initialisation_gives_no_false_residual_in_motion():
     false_peak = np.abs(r_zero).max()
     assert false_peak > 0.5
     # p_hat(0) = B(q0) qd0: no external force, so the residual is only the O(dt) discretisation
-    # of the momentum derivative during the braking (measured 1e-4 of the false peak).
-    assert np.abs(r_init[0]).max() == 0.0
+    # of the momentum derivative during the braking (measured 1e-4 of the false peak). The first
+    # residual is B qd0 - p_hat(0) of one B computed twice (in the observer's update and in its
+    # initialisation): zero to rounding (2.8e-15 N*m measured; exactly 0 while both products
+    # were dots, whose rounding does not depend on what XLA fuses around them).
+    assert np.abs(r_init[0]).max() <= 1e-13
     assert np.abs(r_init).max() < 1e-2 * false_peak
 
 

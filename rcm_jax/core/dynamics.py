@@ -20,6 +20,7 @@ from jax.typing import ArrayLike
 
 from rcm_jax.core.kinematics import Kinematics, kinematics, kinematics_of, point_jacobian
 from rcm_jax.core.params import ArmParams, check_shape
+from rcm_jax.core.small import mm
 
 
 def rnea(
@@ -62,7 +63,7 @@ def rnea(
             a_c = a_c + jnp.cross(w, jnp.cross(w, c[i] - o_prev[i]))
             a = a + jnp.cross(wd, r) + jnp.cross(w, jnp.cross(w, r))
             forces.append(params.mass[i] * a_c)
-            moments_com.append(inertia[i] @ wd + jnp.cross(w, inertia[i] @ w))
+            moments_com.append(mm(inertia[i], wd) + jnp.cross(w, mm(inertia[i], w)))
         # Backward recursion: force f_i and moment n_i (about o_{i-1}) exerted on link i by i-1.
         f = jnp.zeros(3, q.dtype)
         n = jnp.zeros(3, q.dtype)
@@ -75,7 +76,7 @@ def rnea(
                 + moments_com[i]
             )
             f = f + forces[i]
-            tau.append(n @ z[i])
+            tau.append(mm(n, z[i]))
         tau = jnp.stack(tau[::-1])
         if friction:
             tau = tau + params.viscous_friction * qd
@@ -119,7 +120,7 @@ def mass_matrix_ne(params: ArmParams, q: ArrayLike) -> jax.Array:
 def _spatial_inertia(mass, c, inertia_com) -> jax.Array:
     """(6, 6) spatial inertia about the base origin, [angular; linear] ordering."""
     cx = jnp.array([[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]], [-c[1], c[0], 0.0]], dtype=c.dtype)
-    top = jnp.concatenate([inertia_com + mass * cx @ cx.T, mass * cx], axis=1)
+    top = jnp.concatenate([inertia_com + mm(mass * cx, cx.T), mass * cx], axis=1)
     bottom = jnp.concatenate([mass * cx.T, mass * jnp.eye(3, dtype=c.dtype)], axis=1)
     return jnp.concatenate([top, bottom], axis=0)
 
@@ -140,8 +141,8 @@ def crba(params: ArmParams, q: ArrayLike, kin: Kinematics | None = None) -> jax.
         spatial = jax.vmap(_spatial_inertia)(params.mass, c, inertia)  # (7, 6, 6)
         composite = jnp.cumsum(spatial[::-1], axis=0)[::-1]  # I^c_j = sum_{k >= j} I_k
         s = jnp.concatenate([z, jnp.cross(o_prev, z)], axis=1)  # (7, 6)
-        F = jnp.einsum("jab,jb->ja", composite, s)  # I^c_j s_j
-        upper = s @ F.T  # [i, j] = s_i . I^c_j s_j, valid for i <= j
+        F = jnp.sum(composite * s[:, None, :], axis=-1)  # I^c_j s_j
+        upper = mm(s, F.T)  # [i, j] = s_i . I^c_j s_j, valid for i <= j
         iu = jnp.triu(jnp.ones((7, 7), bool))
         return jnp.where(iu, upper, upper.T)
 
@@ -185,7 +186,7 @@ def mass_matrix_dot_qd(params: ArmParams, q: ArrayLike, qd: ArrayLike) -> jax.Ar
 
     q: (7,) rad; qd: (7,) rad/s. Returns (7,) N*m.
     """
-    return mass_matrix_and_derivative(params, q, qd).Bdot @ qd
+    return mm(mass_matrix_and_derivative(params, q, qd).Bdot, qd)
 
 
 def coriolis_matrix(params: ArmParams, q: ArrayLike, qd: ArrayLike) -> jax.Array:
@@ -255,8 +256,8 @@ def forward_dynamics(
         if point_local is None:
             point = T[:3, 3]
         else:
-            point = T[:3, :3] @ check_shape("point_local", point_local, (3,)) + T[:3, 3]
-        rhs = rhs + point_jacobian(kin.frames, link, point)[:3].T @ f_ext
+            point = mm(T[:3, :3], check_shape("point_local", point_local, (3,))) + T[:3, 3]
+        rhs = rhs + mm(point_jacobian(kin.frames, link, point)[:3].T, f_ext)
     B = crba(params, q, kin=kin)
     if implicit_damping is not None:
         B = B + jnp.diag(implicit_damping)

@@ -21,6 +21,14 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 from rcm_jax.core.params import ArmParams, check_shape
+from rcm_jax.core.small import mm
+
+
+def _rotated(R: jax.Array, inertia: jax.Array) -> jax.Array:
+    """R_i I_i R_i^T for a stack of rotations (n, 3, 3) and inertias (n, 3, 3), as
+    multiply-and-sum (`rcm_jax.core.small`)."""
+    RI = jnp.sum(R[:, :, :, None] * inertia[:, None, :, :], axis=2)  # [i, a, c]
+    return jnp.sum(RI[:, :, None, :] * R[:, None, :, :], axis=-1)  # [i, a, d] = (R I)_ac R_dc
 
 
 def dh_transform(a: ArrayLike, alpha: ArrayLike, d: ArrayLike, theta: ArrayLike) -> jax.Array:
@@ -59,7 +67,7 @@ def forward_kinematics(params: ArmParams, q: ArrayLike, world: bool = False) -> 
             T = params.T_world_base.astype(q.dtype)
         frames = [T]
         for i in range(7):
-            T = T @ dh_transform(params.a[i], params.alpha[i], params.d[i], q[i])
+            T = mm(T, dh_transform(params.a[i], params.alpha[i], params.d[i], q[i]))
             frames.append(T)
         return jnp.stack(frames)
 
@@ -103,8 +111,8 @@ def kinematics(params: ArmParams, q: ArrayLike) -> Kinematics:
             axes=frames[:7, :3, 2],
             joint_origins=frames[:7, :3, 3],
             link_origins=o,
-            coms=o + jnp.einsum("ijk,ik->ij", R, params.com),
-            inertias=jnp.einsum("iab,ibc,idc->iad", R, params.inertia, R),
+            coms=o + jnp.sum(R * params.com[:, None, :], axis=-1),  # R_i com_i
+            inertias=_rotated(R, params.inertia),
             p6=p6,
             p7=p7,
         )
@@ -124,7 +132,7 @@ def world_to_base(params: ArmParams, p_world: ArrayLike) -> jax.Array:
     p_world: (3,) m, world frame. Returns (3,) m, base frame.
     """
     T = params.T_world_base
-    return T[:3, :3].T @ (jnp.asarray(p_world) - T[:3, 3])
+    return mm(T[:3, :3].T, jnp.asarray(p_world) - T[:3, 3])
 
 
 def azimuth_world_to_base(params: ArmParams, psi_world: ArrayLike) -> jax.Array:
@@ -135,7 +143,7 @@ def azimuth_world_to_base(params: ArmParams, psi_world: ArrayLike) -> jax.Array:
     """
     psi_world = jnp.asarray(psi_world)
     d = jnp.stack([jnp.cos(psi_world), jnp.sin(psi_world), jnp.zeros_like(psi_world)])
-    d = params.T_world_base[:3, :3].T @ d
+    d = mm(params.T_world_base[:3, :3].T, d)
     return jnp.arctan2(d[1], d[0])
 
 
@@ -145,7 +153,7 @@ def base_to_world(params: ArmParams, p_base: ArrayLike) -> jax.Array:
     p_base: (3,) m, base frame. Returns (3,) m, world frame.
     """
     T = params.T_world_base
-    return T[:3, :3] @ jnp.asarray(p_base) + T[:3, 3]
+    return mm(T[:3, :3], jnp.asarray(p_base)) + T[:3, 3]
 
 
 def tool_points(params: ArmParams, frames: ArrayLike) -> tuple[jax.Array, jax.Array]:
@@ -211,7 +219,7 @@ def geometric_jacobian(
         point = T[:3, 3]
     else:
         point_local = check_shape("point_local", point_local, (3,))
-        point = T[:3, :3] @ point_local + T[:3, 3]
+        point = mm(T[:3, :3], point_local) + T[:3, 3]
     return point_jacobian(frames, link, point)
 
 

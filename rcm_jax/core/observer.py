@@ -18,6 +18,7 @@ from jax.typing import ArrayLike
 
 from rcm_jax.core.dynamics import MassMatrixPass, crba, mass_matrix_and_derivative, rnea
 from rcm_jax.core.params import ArmParams
+from rcm_jax.core.small import mm
 
 
 class ObserverState(NamedTuple):
@@ -49,7 +50,7 @@ def observer_init(params: ArmParams, q0: ArrayLike, qd0: ArrayLike) -> ObserverS
     q0: (7,) rad; qd0: (7,) rad/s. Returns `ObserverState` (p_hat (7,) N*m*s, r (7,) N*m).
     """
     q0 = jnp.asarray(q0)
-    return ObserverState(crba(params, q0) @ qd0, jnp.zeros_like(q0))
+    return ObserverState(mm(crba(params, q0), qd0), jnp.zeros_like(q0))
 
 
 def observer_update(
@@ -82,9 +83,9 @@ def observer_update(
     with jax.named_scope("momentum_observer"):
         mass = mass_matrix_and_derivative(params, q, qd) if mass is None else mass
         B = mass.B if B is None else B
-        r = K0 * (B @ qd - state.p_hat)
+        r = K0 * (mm(B, qd) - state.p_hat)
         n = rnea(params, q, qd, jnp.zeros_like(q), kin=mass.kin) if n is None else n
-        beta_q = n - mass.Bdot @ qd  # eq. 4.10: beta = n - Bdot qd
+        beta_q = n - mm(mass.Bdot, qd)  # eq. 4.10: beta = n - Bdot qd
         p_hat = state.p_hat + dt * (tau - beta_q + r)
         return ObserverState(p_hat, r)
 
@@ -103,10 +104,10 @@ def force_from_residual(J_c: ArrayLike, r: ArrayLike) -> jax.Array:
     1) the unobservable force directions come out as 0 instead of NaN; elsewhere the relative
     bias is about 8 eps / sigma_min^2 (1e-5 in float32, 2e-14 in x64 at the working poses).
     """
-    A = J_c @ J_c.T
+    A = mm(J_c, J_c.T)
     m = A.shape[0]
     mu2 = FORCE_DAMPING_EPS * jnp.finfo(A.dtype).eps * jnp.trace(A) / m
-    return jnp.linalg.solve(A + mu2 * jnp.eye(m, dtype=A.dtype), J_c @ r)
+    return jnp.linalg.solve(A + mu2 * jnp.eye(m, dtype=A.dtype), mm(J_c, r))
 
 
 def force_in_sensor_frame(
@@ -119,4 +120,4 @@ def force_in_sensor_frame(
     Returns (f_7 (3,) N, m_7 (3,) N*m): the moment about the flange of a force at the RCM point.
     """
     m_base = jnp.cross(p_rcm_base - p_flange_base, f_base)
-    return R_base_7.T @ f_base, R_base_7.T @ m_base
+    return mm(R_base_7.T, f_base), mm(R_base_7.T, m_base)

@@ -304,12 +304,14 @@ def contact_force(
     """
     p_inc, v_inc = contact.incision(t)
     axis = p7 - p6
-    length2 = jnp.dot(axis, axis)
-    s = jnp.dot(p_inc - p6, axis) / length2
+    length2 = jnp.sum(axis * axis)
+    s = jnp.sum((p_inc - p6) * axis) / length2
     p_c = p6 + s * axis
     v_c = v6 + s * (v7 - v6)
     u = axis / jnp.sqrt(length2)
-    across = jnp.eye(3, dtype=p6.dtype) - jnp.outer(u, u)
-    f = across @ (contact.stiffness * (p_inc - p_c) + contact.damping * (v_inc - v_c))
+    across = jnp.eye(3, dtype=p6.dtype) - u[:, None] * u[None, :]
+    f = jnp.sum(
+        across * (contact.stiffness * (p_inc - p_c) + contact.damping * (v_inc - v_c)), axis=-1
+    )
     f = jnp.where(contact.stiffness > 0, f, jnp.zeros_like(f))  # stiffness 0: no contact
     return f, p_c, s

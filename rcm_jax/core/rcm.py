@@ -19,6 +19,7 @@ from jax.typing import ArrayLike, DTypeLike
 
 from rcm_jax.core.kinematics import Kinematics, kinematics_of, p6_p7_jacobians, tool_jacobians
 from rcm_jax.core.params import ArmParams, check_shape
+from rcm_jax.core.small import mm
 
 
 def rcm_point(p6: ArrayLike, p7: ArrayLike, lam: ArrayLike) -> jax.Array:
@@ -209,7 +210,7 @@ def pinv_dls(J: ArrayLike, damping: ArrayLike, weights: ArrayLike | None = None)
     """
     m = J.shape[0]
     JW = J if weights is None else J * weights
-    A = JW @ J.T + damping**2 * jnp.eye(m, dtype=J.dtype)
+    A = mm(JW, J.T) + damping**2 * jnp.eye(m, dtype=J.dtype)
     return jnp.linalg.solve(A, JW).T  # A symmetric: (A^-1 J W)^T = W J^T A^-1
 
 
@@ -322,7 +323,7 @@ def rcm_control(
                 (gains.K_lambda * (target.lambda_d - lam))[None],
             ]
         )
-        xdot = Jp @ Ke + w - Jp @ (J @ w)  # (I - J^+ J) w without forming the 8x8 projector
+        xdot = mm(Jp, Ke) + w - mm(Jp, mm(J, w))  # (I - J^+ J) w without forming the 8x8 projector
         xdot = jnp.clip(xdot, -gains.clamp, gains.clamp)
         info = RCMInfo(e_rcm, e_t, p_rcm, p6, penetration_angle(p6, p_rcm))
         return xdot, info

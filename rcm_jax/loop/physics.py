@@ -20,6 +20,7 @@ import numpy as np
 from rcm_jax.core.dynamics import forward_dynamics
 from rcm_jax.core.kinematics import Kinematics, forward_kinematics
 from rcm_jax.core.params import ArmParams
+from rcm_jax.core.small import mm
 from rcm_jax.loop.scenario import Scenario
 
 COULOMB_SMOOTHING = 0.01  # rad/s: Coulomb friction -c tanh(qd / 0.01), smooth for gradients
@@ -78,7 +79,7 @@ def physics_model(
     """
     h = sc.dt / sc.n_substeps
     R = models.true.T_world_base[:3, :3]
-    f_base = R.T @ f_world
+    f_base = mm(R.T, f_world)
 
     def sub(q, qd, kin):
         qdd = forward_dynamics(
@@ -135,8 +136,8 @@ def physics_mjx(
         # world frame as MuJoCo's xfrc_applied wants it; MJX computes its own kinematics too, so
         # the caller's base-frame pass is not used here (its conversion would only add rounding)
         T7 = forward_kinematics(true, d.qpos, world=True)[7]
-        p_app = T7[:3, :3] @ p_local + T7[:3, 3]
-        com7 = T7[:3, :3] @ true.com[6] + T7[:3, 3]
+        p_app = mm(T7[:3, :3], p_local) + T7[:3, 3]
+        com7 = mm(T7[:3, :3], true.com[6]) + T7[:3, 3]
         xfrc = (
             jnp.zeros_like(d.xfrc_applied)
             .at[body7]

@@ -58,6 +58,7 @@ from rcm_jax.core.kinematics import (
 from rcm_jax.core.observer import ObserverState, force_from_residual, observer_init, observer_update
 from rcm_jax.core.params import ArmParams
 from rcm_jax.core.rcm import RCMTarget, p6_target, rcm_control, rcm_point, scheduled_value
+from rcm_jax.core.small import mm
 from rcm_jax.loop.physics import PHYSICS, Models
 from rcm_jax.loop.scenario import Scenario
 
@@ -153,11 +154,11 @@ def tool_state(params: ArmParams, kin: Kinematics, qd: ArrayLike, lam: ArrayLike
     t = params.T_world_base[:3, 3]
     return ToolState(
         jac=jac,
-        p6=R @ jac.p6 + t,
-        p7=R @ jac.p7 + t,
-        v6=R @ (jac.J6 @ qd),
-        v7=R @ (jac.J7 @ qd),
-        p_rcm=R @ rcm_point(jac.p6, jac.p7, lam) + t,
+        p6=mm(R, jac.p6) + t,
+        p7=mm(R, jac.p7) + t,
+        v6=mm(R, mm(jac.J6, qd)),
+        v7=mm(R, mm(jac.J7, qd)),
+        p_rcm=mm(R, rcm_point(jac.p6, jac.p7, lam)) + t,
     )
 
 
@@ -178,7 +179,7 @@ def external_force(
     lam_c = jnp.where(sc.contact.stiffness > 0, s_c, lam)
     p_app_b = st.jac.p6 + lam_c * (st.jac.p7 - st.jac.p6)
     T7 = kin.frames[7]
-    p_local = T7[:3, :3].T @ (p_app_b - T7[:3, 3])
+    p_local = mm(T7[:3, :3].T, p_app_b - T7[:3, 3])
     return f_profile + f_contact, p_local, st
 
 
@@ -226,7 +227,7 @@ def compensation_torque(sc: Scenario, kin: Kinematics, s: LoopState) -> jax.Arra
         return s.observer.r
     jac = tool_jacobians(kin)
     J_c = jac.J6 + s.lam * (jac.J7 - jac.J6)
-    return J_c.T @ force_from_residual(J_c, s.observer.r)
+    return mm(J_c.T, force_from_residual(J_c, s.observer.r))
 
 
 def sense(sc: Scenario, s: LoopState) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -419,7 +420,7 @@ def control_step(
         if not on_arm:
             meas = mass_matrix_and_derivative(nominal, q_meas, qd_meas)  # kinematics, B, Bdot
         n = rnea(nominal, q_meas, qd_meas, jnp.zeros_like(q_meas), kin=meas.kin)
-        tau = meas.B @ (sc.K_P * (q_d - q_meas) + sc.K_D * (xdot[:7] - qd_meas)) + n
+        tau = mm(meas.B, sc.K_P * (q_d - q_meas) + sc.K_D * (xdot[:7] - qd_meas)) + n
         if sc.compensation != "none":
             tau = tau - sc.K_comp * compensation_torque(sc, meas.kin, s)
     # --- environment and physics
@@ -440,7 +441,7 @@ def control_step(
     # --- reaction: move the trocar reference (x, y) with the estimated world force; it reads
     # the unfiltered estimate: a low-pass inside this loop (0.5 Hz against a 0.25 Hz incision)
     # made the admittance oscillate, contact force 28 N RMS instead of 0.06 N
-    f_react = R_wb @ force_estimate(obs.r)[2]
+    f_react = mm(R_wb, force_estimate(obs.r)[2])
     new = next_state(
         s,
         q,
@@ -465,7 +466,7 @@ def control_step(
         J_w = J_w.at[:3].set(J_c)
         wrench_b = force_from_residual(J_w, r_f)
         T7 = kin_true.frames[7]
-        p_app_b = T7[:3, :3] @ p_local + T7[:3, 3]
+        p_app_b = mm(T7[:3, :3], p_local) + T7[:3, 3]
         J_app = point_jacobian(kin_true.frames, 7, p_app_b)[:3]
         return log_row(
             sc,
@@ -475,10 +476,10 @@ def control_step(
             st_true.jac.p6,
             p_rcm=st_true.p_rcm,
             f_ext=f_world,
-            f_hat=R_wb @ f_hat_b,  # eq. 5.7
-            f_hat_sensor=frames[7][:3, :3].T @ f_hat_b,  # eq. 4.9 (force at the flange sensor)
-            wrench_hat=jnp.concatenate([R_wb @ wrench_b[:3], R_wb @ wrench_b[3:]]),
-            tau_ext=J_app.T @ (R_wb.T @ f_world),
+            f_hat=mm(R_wb, f_hat_b),  # eq. 5.7
+            f_hat_sensor=mm(frames[7][:3, :3].T, f_hat_b),  # eq. 4.9 (force at the flange sensor)
+            wrench_hat=jnp.concatenate([mm(R_wb, wrench_b[:3]), mm(R_wb, wrench_b[3:])]),
+            tau_ext=mm(J_app.T, mm(R_wb.T, f_world)),
             residual=obs.r,
             tau_cmd=tau,
         )
