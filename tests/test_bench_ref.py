@@ -201,7 +201,9 @@ def test_rcm_law_equals_rcm_control(params, rng, extended, pinv, weight_lambda):
     for i in range(b):
         target = RCMTarget(p_trocar[i], lambda_d[i], gamma[i], psi[i])
         ref, _ = rcm_control(params, g, q[i], lam[i], target, options)
-        np.testing.assert_allclose(xdot[i], np.asarray(ref), rtol=0, atol=1e-12, err_msg=f"{i}")
+        # float64 rounding, amplified by the damped least-squares solve: up to 1.5e-12 measured
+        # (lambda = 1, extended law) since rcm_jax's products are multiply-and-sum
+        np.testing.assert_allclose(xdot[i], np.asarray(ref), rtol=0, atol=1e-11, err_msg=f"{i}")
     assert np.abs(xdot).max() > 0.05  # the errors are large enough to drive the law
 
 

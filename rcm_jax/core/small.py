@@ -3,11 +3,11 @@
 `mm(a, b)` is `a @ b` for the 3x3, 4x4, 6x7 and 7x7 operands of one arm. XLA compiles a dot
 into its own kernel that nothing is fused into (on the CPU also the slices that feed it, each
 copied out first), so a control step of one arm ran about a hundred such kernels; as
-multiply-and-sum the products fuse with their neighbours. Measured on the 2-core CPU of
-`results/bench/cpu.md` (same session, same process kind), the reference step ran 2.3x faster
-for one member and 2.1x for 1024 (see `results/bench/small_products_cpu.md`). The result
-equals `a @ b` to rounding (the sums run in another order). Under `vmap` the batch axis is
-added as by `@`.
+multiply-and-sum the products fuse with their neighbours. Measured side by side on a 2-core
+CPU (`results/bench/small_products_cpu.md`), the reference step of the `model` backend ran 4.6x
+faster for one member and 1.75x for 1024, the `mjx` backend's 2.3x for 1024. The result equals
+`a @ b` to rounding (the sums run in another order, and XLA may contract a product and a sum
+differently in different fusions). Under `vmap` the batch axis is added as by `@`.
 """
 
 from __future__ import annotations
