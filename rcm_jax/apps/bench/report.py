@@ -82,7 +82,7 @@ def targets(sections: dict) -> list[str]:
     best_ref = max(ref, key=lambda r: r["env_steps_per_s"]) if ref else None
     for backend, goal in (("mjx", 1e7), ("model", 1e8)):
         big = [r for r in roll if r["backend"] == backend and r["batch"] >= 16384]
-        if backend == "model" and big and not any(r.get("step") != "reference" for r in big):
+        if backend == "model" and big and all(r.get("step") == "reference" for r in big):
             r = max(big, key=lambda r: r["env_steps_per_s"])
             out.append(
                 f"- model closed loop at batch >= 16384: the reference step only "

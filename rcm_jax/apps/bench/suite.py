@@ -65,13 +65,16 @@ def _ints(text: str, name: str) -> list[int]:
     return vals
 
 
-def _steps(text: str, name: str) -> list[str]:
-    """The steps named by a comma-separated flag: 'fast' (`rcm_jax.loop.fast_step`), 'reference'."""
-    steps = [s for s in text.split(",") if s]
-    for s in steps:
-        if s not in ("reference", "fast"):
-            raise ValueError(f"{name}: unknown {s!r}; expected reference, fast")
-    return steps
+def _names(text: str, name: str, allowed) -> list[str]:
+    """The names of a comma-separated flag, each one of `allowed` (ValueError naming the flag)."""
+    names = [s for s in text.split(",") if s]
+    for s in names:
+        if s not in allowed:
+            raise ValueError(f"{name}: unknown {s!r}; expected from {list(allowed)}")
+    return names
+
+
+STEPS = ("reference", "fast")  # the reference step and the fast path (`rcm_jax.loop.fast_step`)
 
 
 def run_bench(args, log=print, partial=None) -> list[str]:
@@ -105,8 +108,8 @@ def run_bench(args, log=print, partial=None) -> list[str]:
         if partial is not None:
             partial(report() + ["(incomplete: the run is still going or was cut short)", ""])
 
-    rollout_steps = _steps(args.rollout_steps, "--rollout-steps")
-    grad_steps = _steps(args.grad_steps, "--grad-steps")
+    rollout_steps = _names(args.rollout_steps, "--rollout-steps", STEPS)
+    grad_steps = _names(args.grad_steps, "--grad-steps", STEPS)
     if "rollout" in parts:
         for b in backends:
             for n in _ints(args.sizes if b == "model" else args.mjx_sizes, "--sizes"):
@@ -117,10 +120,7 @@ def run_bench(args, log=print, partial=None) -> list[str]:
                     fast = step == "fast"
                     add("rollout", rollout_throughput(b, n, args.duration, args.repeats, fast))
     grad_backends = [b for b in (args.grad_backends or args.backends).split(",") if b]
-    remats = [r for r in args.remat.split(",") if r]
-    for r in remats:
-        if r not in REMATS:
-            raise ValueError(f"--remat: unknown {r!r}; expected from {list(REMATS)}")
+    remats = _names(args.remat, "--remat", REMATS)
     if "grad" in parts:
         for b in grad_backends:
             for n in _ints(args.grad_sizes, "--grad-sizes"):
