@@ -141,7 +141,7 @@ def crba(params: ArmParams, q: ArrayLike, kin: Kinematics | None = None) -> jax.
         spatial = jax.vmap(_spatial_inertia)(params.mass, c, inertia)  # (7, 6, 6)
         composite = jnp.cumsum(spatial[::-1], axis=0)[::-1]  # I^c_j = sum_{k >= j} I_k
         s = jnp.concatenate([z, jnp.cross(o_prev, z)], axis=1)  # (7, 6)
-        F = jax.vmap(mm)(composite, s)  # I^c_j s_j
+        F = jnp.sum(composite * s[:, None, :], axis=-1)  # I^c_j s_j
         upper = mm(s, F.T)  # [i, j] = s_i . I^c_j s_j, valid for i <= j
         iu = jnp.triu(jnp.ones((7, 7), bool))
         return jnp.where(iu, upper, upper.T)

@@ -24,6 +24,13 @@ from rcm_jax.core.params import ArmParams, check_shape
 from rcm_jax.core.small import mm
 
 
+def _rotated(R: jax.Array, inertia: jax.Array) -> jax.Array:
+    """R_i I_i R_i^T for a stack of rotations (n, 3, 3) and inertias (n, 3, 3), as
+    multiply-and-sum (`rcm_jax.core.small`)."""
+    RI = jnp.sum(R[:, :, :, None] * inertia[:, None, :, :], axis=2)  # [i, a, c]
+    return jnp.sum(RI[:, :, None, :] * R[:, None, :, :], axis=-1)  # [i, a, d] = (R I)_ac R_dc
+
+
 def dh_transform(a: ArrayLike, alpha: ArrayLike, d: ArrayLike, theta: ArrayLike) -> jax.Array:
     """Homogeneous transform `Rz(theta) Tz(d) Tx(a) Rx(alpha)` of one DH link (eq. 2.1).
 
@@ -104,8 +111,8 @@ def kinematics(params: ArmParams, q: ArrayLike) -> Kinematics:
             axes=frames[:7, :3, 2],
             joint_origins=frames[:7, :3, 3],
             link_origins=o,
-            coms=o + jax.vmap(mm)(R, params.com),  # R_i com_i
-            inertias=jax.vmap(lambda r, i: mm(mm(r, i), r.T))(R, params.inertia),  # R_i I_i R_i^T
+            coms=o + jnp.sum(R * params.com[:, None, :], axis=-1),  # R_i com_i
+            inertias=_rotated(R, params.inertia),
             p6=p6,
             p7=p7,
         )
