@@ -148,7 +148,7 @@ def test_target_verdicts_use_the_matching_rows():
     model = next(x for x in lines if x.startswith("- model"))
     assert "GPU target 1e+08: MISSED" in model
     grad = next(x for x in lines if x.startswith("- gradient"))
-    assert "0.20 x forward (target >= 0.25: MISSED)" in grad and "16 GB: met" in grad
+    assert "0.200 x forward (target >= 0.25: MISSED)" in grad and "16 GB: met" in grad
     first = [x for x in lines if x.startswith("- time to first result")]
     assert "31 s (CPU target <= 30 s: MISSED)" in first[0]
     assert "6 s (CPU target <= 5 s: MISSED)" in first[1]
@@ -273,6 +273,40 @@ def test_rollout_profile_splits_a_control_step():
     assert any(s.startswith("momentum_observer") for s in scopes)
     assert any(s.startswith("rcm_control") for s in scopes)
     assert not any(s.split("/")[0] in ("while", "body", "closed_call") for s in scopes)
+
+
+def test_grad_profile_splits_the_gradient_by_pass():
+    """The gradient profile's pass rows (forward, recomputed steps, backward) and its (pass,
+    scope, op) rows each sum back to the device time of the first row; the rollout's named
+    scopes are found under the transformations of the gradient (jvp, transpose) and the
+    checkpoint's recomputation."""
+    rows = bench.grad_profile("model", 2, 0.01, remat="step", top=1000)
+    head = rows[0]
+    assert head["phase"] == "all" and head["steps"] == 10 and head["kernels_per_step"] >= 1
+    passes = [r for r in rows[1:] if r["scope"] == "(all)"]
+    parts = [r for r in rows[1:] if r["scope"] != "(all)"]
+    assert {r["phase"] for r in passes} == {"forward", "recompute", "backward"}
+    for group in (passes, parts):
+        assert sum(r["device_us_per_step"] for r in group) == pytest.approx(
+            head["device_us_per_step"]
+        )
+        assert sum(r["share"] for r in group) == pytest.approx(1.0)
+    for phase in ("recompute", "backward"):
+        scopes = {r["scope"] for r in parts if r["phase"] == phase}
+        assert any(s.startswith("rcm_control") for s in scopes), (phase, scopes)
+        assert not any(t in s for s in scopes for t in ("jvp(", "transpose(", "vmap(")), scopes
+
+
+def test_pass_of_reads_the_gradient_name_stack():
+    assert xla_program.pass_of("jit(f)/jvp()/while/body/closed_call/mystep/sin") == "forward"
+    back = "jit(f)/transpose(jvp(vmap()))/while/body/closed_call/checkpoint/mystep/mul"
+    assert xla_program.pass_of(back) == "backward"
+    again = back.replace("checkpoint/", "checkpoint/rematted_computation/")
+    assert xla_program.pass_of(again) == "recompute"
+    assert xla_program.scope_of(again) == "mystep"
+    assert xla_program.scope_of("jit(f)/transpose(jvp(vmap(rnea)))/kinematics/add") == (
+        "rnea/kinematics"
+    )
 
 
 def test_hlo_op_table_reads_opcode_and_scope():

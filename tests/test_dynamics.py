@@ -320,3 +320,44 @@ def test_grad_of_rnea_scalar_matches_central_differences(params, states):
     scale = max(np.abs(grad).max(), 1.0)
     np.testing.assert_allclose(grad, fd, atol=1e-6 * scale)
     assert np.abs(grad).max() > 1.0  # a non-trivial gradient
+
+
+def test_spd_solve_equals_a_dense_solve_reading_the_lower_triangle_only():
+    """core.small.spd_solve (the step's linear systems) against LAPACK's solve, for the sizes of
+    the step (3, 6, 7) with one and several right-hand sides; the upper triangle is ignored."""
+    from rcm_jax.core.small import spd_solve
+
+    rng = np.random.default_rng(3)
+    solve = jax.jit(spd_solve)
+    for n, k in ((3, None), (6, 8), (7, None), (7, 2)):
+        X = rng.normal(size=(n, n))
+        A = X @ X.T + 0.1 * np.eye(n)
+        b = rng.normal(size=(n,) if k is None else (n, k))
+        garbage = np.tril(A) + np.triu(rng.normal(size=(n, n)), 1)
+        x = np.asarray(solve(jnp.asarray(garbage), jnp.asarray(b)))
+        assert x.shape == b.shape
+        np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=0, atol=1e-12 * np.abs(x).max())
+    with pytest.raises(ValueError, match="spd_solve: expected A"):
+        spd_solve(jnp.eye(3), jnp.ones(4))
+
+
+def test_grad_of_spd_solve_matches_central_differences():
+    """Reverse mode through the unrolled factorisation (the tuning gradient goes through it)
+    against central differences of a symmetric A(t) and b(t)."""
+    from rcm_jax.core.small import spd_solve
+
+    rng = np.random.default_rng(4)
+    X, Y = rng.normal(size=(2, 7, 7))
+    b0, b1, w = rng.normal(size=(3, 7))
+
+    def f(t):
+        M = X + t[0] * Y
+        A = M @ M.T + (0.5 + t[1] ** 2) * jnp.eye(7)
+        return jnp.dot(w, spd_solve(A, b0 + t[2] * b1))
+
+    t = jnp.array([0.3, -0.7, 1.1])
+    grad = np.asarray(jax.grad(f)(t))
+    h = 1e-6
+    fd = np.array([(f(t + h * e) - f(t - h * e)) / (2 * h) for e in np.eye(3)])
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8)
+    assert np.abs(grad).max() > 1e-3

@@ -20,7 +20,7 @@ from jax.typing import ArrayLike
 
 from rcm_jax.core.kinematics import Kinematics, kinematics, kinematics_of, point_jacobian
 from rcm_jax.core.params import ArmParams, check_shape
-from rcm_jax.core.small import mm
+from rcm_jax.core.small import mm, spd_solve
 
 
 def rnea(
@@ -261,4 +261,4 @@ def forward_dynamics(
     B = crba(params, q, kin=kin)
     if implicit_damping is not None:
         B = B + jnp.diag(implicit_damping)
-    return jnp.linalg.solve(B, rhs)
+    return spd_solve(B, rhs)

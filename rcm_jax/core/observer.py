@@ -18,7 +18,7 @@ from jax.typing import ArrayLike
 
 from rcm_jax.core.dynamics import MassMatrixPass, crba, mass_matrix_and_derivative, rnea
 from rcm_jax.core.params import ArmParams
-from rcm_jax.core.small import mm
+from rcm_jax.core.small import mm, spd_solve
 
 
 class ObserverState(NamedTuple):
@@ -107,7 +107,7 @@ def force_from_residual(J_c: ArrayLike, r: ArrayLike) -> jax.Array:
     A = mm(J_c, J_c.T)
     m = A.shape[0]
     mu2 = FORCE_DAMPING_EPS * jnp.finfo(A.dtype).eps * jnp.trace(A) / m
-    return jnp.linalg.solve(A + mu2 * jnp.eye(m, dtype=A.dtype), mm(J_c, r))
+    return spd_solve(A + mu2 * jnp.eye(m, dtype=A.dtype), mm(J_c, r))
 
 
 def force_in_sensor_frame(

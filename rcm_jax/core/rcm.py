@@ -19,7 +19,7 @@ from jax.typing import ArrayLike, DTypeLike
 
 from rcm_jax.core.kinematics import Kinematics, kinematics_of, p6_p7_jacobians, tool_jacobians
 from rcm_jax.core.params import ArmParams, check_shape
-from rcm_jax.core.small import mm
+from rcm_jax.core.small import mm, spd_solve
 
 
 def rcm_point(p6: ArrayLike, p7: ArrayLike, lam: ArrayLike) -> jax.Array:
@@ -211,7 +211,7 @@ def pinv_dls(J: ArrayLike, damping: ArrayLike, weights: ArrayLike | None = None)
     m = J.shape[0]
     JW = J if weights is None else J * weights
     A = mm(JW, J.T) + damping**2 * jnp.eye(m, dtype=J.dtype)
-    return jnp.linalg.solve(A, JW).T  # A symmetric: (A^-1 J W)^T = W J^T A^-1
+    return spd_solve(A, JW).T  # A symmetric: (A^-1 J W)^T = W J^T A^-1
 
 
 def pinv_exact(J: ArrayLike, weights: ArrayLike | None = None) -> jax.Array:

@@ -12,7 +12,12 @@ from rcm_jax.apps.bench.compile_time import time_to_first_result
 from rcm_jax.apps.bench.host import cpu_count, process_pool
 from rcm_jax.apps.bench.kernels import KERNELS, kernel_fns, kernel_program, kernel_throughput
 from rcm_jax.apps.bench.members import thesis_members
-from rcm_jax.apps.bench.profiling import kernel_profile, rollout_profile, step_cost_alone
+from rcm_jax.apps.bench.profiling import (
+    grad_profile,
+    kernel_profile,
+    rollout_profile,
+    step_cost_alone,
+)
 from rcm_jax.apps.bench.reference import (
     compare,
     kernel_references,
@@ -46,6 +51,7 @@ __all__ = [
     "reference_rollout",
     "reference_throughput",
     "rollout_profile",
+    "grad_profile",
     "rollout_throughput",
     "run_bench",
     "step_cost_alone",

@@ -1,5 +1,6 @@
-"""The profile rows of `rcm-jax bench`: where the time of a kernel (part "profile") and of one
-control step of the closed loop (part "rollout-profile") goes, from JAX's profiler trace
+"""The profile rows of `rcm-jax bench`: where the time of a kernel (part "profile"), of one
+control step of the closed loop (part "rollout-profile") and of the tuning loss's gradient
+(part "grad-profile") goes, from JAX's profiler trace
 (`rcm_jax.apps.bench.trace`) and XLA's cost analysis (`rcm_jax.apps.bench.xla_program`): the
 "why" of the kernel and rollout rows.
 """
@@ -11,6 +12,7 @@ import jax.numpy as jnp
 
 from rcm_jax.apps.bench.kernels import KERNELS, kernel_program
 from rcm_jax.apps.bench.members import thesis_members
+from rcm_jax.apps.bench.rollouts import loss_gradient_program
 from rcm_jax.apps.bench.timing import timed
 from rcm_jax.apps.bench.trace import by_scope, device_events, profile_trace, top_rows
 from rcm_jax.apps.bench.xla_program import cost, hlo_ops
@@ -124,6 +126,67 @@ def rollout_profile(backend: str, n: int, steps: int = 100, top: int = 12) -> li
                 kernels_per_step=count[(scope, kind)] / n_steps,
                 device_us_per_step=us / n_steps,
                 share=us / sum(total.values()),
+            )
+        )
+    return rows
+
+
+def grad_profile(backend: str, n: int, duration: float, remat: str = "step", top: int = 16):
+    """Where the tuning loss's gradient (the program of the grad part: value_and_grad through
+    the reference rollouts of n bench members for `duration` s) spends its time, per control
+    step, split by pass (`xla_program.pass_of`: the forward pass, the checkpointed steps run
+    again, the backward pass), named scope and kind of op; against `rollout_profile`'s
+    forward step, the "why" of the gradient's ratio to the forward. The first row sums it up
+    (wall and device time and kernels per control step); the others are the `top` largest
+    (pass, scope, op) keys and the rest."""
+    compiled, theta, batch, _ = loss_gradient_program(backend, n, duration, remat)
+    ops = hlo_ops(compiled.as_text())
+    args = (theta, batch)
+    _, wall, _ = timed(compiled, *args, repeats=1)
+    events, pids = profile_trace(compiled, args, repeats=1, warm=True)
+    dev = device_events(events, pids, ops)
+    if not dev:
+        raise RuntimeError(f"grad_profile: no device work of the {backend} gradient in the trace")
+    total, count = by_scope(dev, ops, passes=True)
+    n_steps = batch.n_steps
+    base = dict(part="grad profile", backend=backend, remat=remat, batch=n, steps=n_steps)
+    all_us = sum(total.values())
+    rows = [
+        dict(
+            base,
+            phase="all",
+            scope="(one control step)",
+            op="all",
+            kernels_per_step=len(dev) / n_steps,
+            wall_us_per_step=wall * 1e6 / n_steps,
+            device_us_per_step=sum(us for _, us in dev) / n_steps,
+            share=1.0,
+        )
+    ]
+    for pass_ in ("forward", "recompute", "backward"):  # the passes summed up
+        keys = [k for k in total if k[0] == pass_]
+        if keys:
+            rows.append(
+                dict(
+                    base,
+                    phase=pass_,
+                    scope="(all)",
+                    op="all",
+                    kernels_per_step=sum(count[k] for k in keys) / n_steps,
+                    device_us_per_step=sum(total[k] for k in keys) / n_steps,
+                    share=sum(total[k] for k in keys) / all_us,
+                )
+            )
+    for (pass_, scope, kind), us in top_rows(total, count, top):
+        rows.append(
+            dict(
+                base,
+                phase=pass_,
+                scope=scope,
+                op=kind,
+                kernels_per_step=count[(pass_, scope, kind)] / n_steps,
+                device_us_per_step=us / n_steps,
+                share=us / all_us,
             )
         )
     return rows

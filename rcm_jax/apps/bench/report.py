@@ -122,7 +122,7 @@ def targets(sections: dict) -> list[str]:
         if fwd:
             ratio = g["env_steps_per_s"] / fwd[0]["env_steps_per_s"]
             line += (
-                f", {ratio:.2f} x forward (target >= 0.25: {'met' if ratio >= 0.25 else 'MISSED'})"
+                f", {ratio:.3f} x forward (target >= 0.25: {'met' if ratio >= 0.25 else 'MISSED'})"
             )
         if g.get("program_GB") is not None:
             line += f"; XLA buffers {g['program_GB']:.3g} GB"

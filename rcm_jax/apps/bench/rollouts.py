@@ -51,6 +51,22 @@ def rollout_throughput(
 REMATS = {"step": "step", "sample": "sample", "none": False}
 
 
+def loss_gradient_program(
+    backend: str, n: int, duration: float, remat: str = "step", fast: bool = False
+):
+    """(compiled value_and_grad of the default tuning loss with respect to K_rcm, K_t and K_0,
+    theta, the batch of n bench members, compile s): the program of the grad and grad-profile
+    parts."""
+    if remat not in REMATS:
+        raise ValueError(f"remat: unknown {remat!r}; expected from {list(REMATS)}")
+    batch = thesis_members(n, duration, backend)
+    loss = tune.make_loss(lwr4plus(), tune.LossWeights(), batch, remat=REMATS[remat], fast=fast)
+    theta = tune.init(jax.tree_util.tree_map(lambda x: x[0], batch), ("K_rcm", "K_t", "K_0"))
+    t0 = time.perf_counter()
+    compiled = jax.jit(jax.value_and_grad(loss, has_aux=True)).lower(theta, batch).compile()
+    return compiled, theta, batch, time.perf_counter() - t0
+
+
 def gradient_throughput(
     backend: str,
     n: int,
@@ -65,12 +81,7 @@ def gradient_throughput(
 
     With run=False the program is only compiled: its memory is XLA's buffer assignment
     (arguments + outputs + temporaries), exact for this backend without running it."""
-    batch = thesis_members(n, duration, backend)
-    loss = tune.make_loss(lwr4plus(), tune.LossWeights(), batch, remat=REMATS[remat], fast=fast)
-    theta = tune.init(jax.tree_util.tree_map(lambda x: x[0], batch), ("K_rcm", "K_t", "K_0"))
-    t0 = time.perf_counter()
-    compiled = jax.jit(jax.value_and_grad(loss, has_aux=True)).lower(theta, batch).compile()
-    compile_s = time.perf_counter() - t0
+    compiled, theta, batch, compile_s = loss_gradient_program(backend, n, duration, remat, fast)
     program = program_bytes(compiled)
     row = dict(
         part="grad" if run else "memory",

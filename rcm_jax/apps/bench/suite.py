@@ -17,6 +17,10 @@ reported as such), with its batch size, dtype and device. Parts:
             the same for one control step of the closed loop, each backend at its largest batch:
             wall and device time per step, kernels per step, XLA's bytes and flops of a step
             (the "why" of the rollout rows)
+  grad-profile
+            the same for the gradient part's program (largest --grad-sizes, first --remat), split
+            also by pass: forward, checkpointed steps recomputed, backward (the "why" of the
+            gradient's ratio to the forward)
   step-cost XLA's flops and bytes per member of one control step, as traced and as compiled,
             of this checkout and (`--baseline-rev`) of an older git revision, in one run
   mjx-impl  MJX's own step under impl="jax" and impl="warp" (`mjx_impl`): steps/s, agreement,
@@ -33,7 +37,7 @@ from rcm_jax.apps.bench.compile_time import time_to_first_result
 from rcm_jax.apps.bench.host import cpu_count
 from rcm_jax.apps.bench.kernels import KERNELS, kernel_throughput
 from rcm_jax.apps.bench.mjx_impl import mjx_impl_rows
-from rcm_jax.apps.bench.profiling import kernel_profile, rollout_profile
+from rcm_jax.apps.bench.profiling import grad_profile, kernel_profile, rollout_profile
 from rcm_jax.apps.bench.reference.kernels import kernel_references
 from rcm_jax.apps.bench.reference.run import reference_throughput
 from rcm_jax.apps.bench.report import device_line, format_table, targets
@@ -50,6 +54,7 @@ PARTS = (
     "compile",
     "profile",
     "rollout-profile",
+    "grad-profile",
     "step-cost",
     "mjx-impl",
 )
@@ -174,6 +179,11 @@ def run_bench(args, log=print, partial=None) -> list[str]:
             n = max(_ints(args.sizes if b == "model" else args.mjx_sizes, "--sizes"))
             for row in rollout_profile(b, n, args.profile_steps):
                 add("rollout profile", row)
+    if "grad-profile" in parts:
+        for b in grad_backends:
+            n = max(_ints(args.grad_sizes, "--grad-sizes"))
+            for row in grad_profile(b, n, args.grad_duration, remats[0]):
+                add("grad profile", row)
     if "step-cost" in parts:
         n = max(_ints(args.sizes, "--sizes"))
         baseline = {k: getattr(args, k, None) for k in ("baseline_rev", "baseline_src")}

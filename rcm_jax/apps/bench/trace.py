@@ -14,7 +14,7 @@ import tempfile
 
 import jax
 
-from rcm_jax.apps.bench.xla_program import op_class, scope_of
+from rcm_jax.apps.bench.xla_program import op_class, pass_of, scope_of
 
 
 def profile_trace(compiled, args, repeats: int, warm: bool = False) -> tuple[list[dict], dict]:
@@ -90,18 +90,24 @@ def device_events(events, pids, ops) -> list[tuple[str, float]]:
     return out
 
 
-def by_scope(events, ops) -> tuple[collections.Counter, collections.Counter]:
-    """({(named scope, kind of op): summed us}, {same key: events}) of `device_events`."""
+def by_scope(events, ops, passes: bool = False) -> tuple[collections.Counter, collections.Counter]:
+    """({(named scope, kind of op): summed us}, {same key: events}) of `device_events`; with
+    `passes`, keys (pass of a gradient (`xla_program.pass_of`), named scope, kind of op)."""
     total = collections.Counter()
     count = collections.Counter()
     for name, us in events:
         if name in ops:
             opcode, op_name = ops[name]
             key = (scope_of(op_name), op_class(name, opcode))
-        elif name.startswith("command_buffer"):  # kernels XLA launched as one CUDA graph
-            key = ("-", "CUDA graph (command buffer)")
-        else:  # a copy or an event XLA did not name after an instruction
-            key = ("-", re.sub(r"[\s_]*\d+$", "", name)[:40] or "?")
+            if passes:
+                key = (pass_of(op_name), *key)
+        else:
+            if name.startswith("command_buffer"):  # kernels XLA launched as one CUDA graph
+                key = ("-", "CUDA graph (command buffer)")
+            else:  # a copy or an event XLA did not name after an instruction
+                key = ("-", re.sub(r"[\s_]*\d+$", "", name)[:40] or "?")
+            if passes:
+                key = ("-", *key)
         total[key] += us
         count[key] += 1
     return total, count
@@ -116,6 +122,7 @@ def top_rows(total: collections.Counter, count: collections.Counter, top: int):
     ranked = total.most_common()
     if len(ranked) > top:
         rest = ranked[top:]
-        ranked = ranked[:top] + [(REST, sum(us for _, us in rest))]
-        count[REST] = sum(count[key] for key, _ in rest)
+        key = REST + ("-",) * (len(rest[0][0]) - len(REST))  # ("(rest)", "-", ...) as long
+        ranked = ranked[:top] + [(key, sum(us for _, us in rest))]
+        count[key] = sum(count[k] for k, _ in rest)
     return ranked

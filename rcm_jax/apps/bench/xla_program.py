@@ -89,9 +89,28 @@ _WRAPPERS = (
 )
 
 
+def pass_of(op_name: str) -> str:
+    """Which pass of a reverse-mode gradient an op belongs to, from its name stack: "recompute"
+    (a checkpointed computation run again in the backward pass, `rematted_computation`),
+    "backward" (the transposed, cotangent computation), else "forward" (the primal pass; all
+    of a program without gradients). A fusion carries the name of its root op."""
+    if "rematted_computation" in op_name:
+        return "recompute"
+    if "transpose(" in op_name:
+        return "backward"
+    return "forward"
+
+
+def _unwrapped(part: str) -> str:
+    """'jvp(vmap(rnea))' -> 'rnea': a name stack entry without its transformations."""
+    while (m := re.fullmatch(r"(vmap|jvp|transpose)\((.*)\)", part)) is not None:
+        part = m.group(2)
+    return part
+
+
 def scope_of(op_name: str) -> str:
     """The named scopes of an op: 'jit(f)/vmap(rnea)/forward_kinematics/stack' -> 'rnea/
     forward_kinematics' (transformations and loop wrappers dropped)."""
     parts = op_name.split("/")[1:-1]
-    parts = [re.sub(r"^(vmap|jvp|transpose)\((.*)\)$", r"\2", x) for x in parts]
+    parts = [_unwrapped(x) for x in parts]
     return "/".join(x for x in parts if x and x not in _WRAPPERS) or "-"
