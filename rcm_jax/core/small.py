@@ -46,9 +46,10 @@ def spd_solve(A: ArrayLike, b: ArrayLike) -> jax.Array:
     whole-vector update, under constant masks, so XLA sees n short chains of elementwise
     arithmetic and small sums. (`rcm_jax.core.scalar.ldl_solve`, the same factorisation entry
     by entry for the fast path's batch-last scalars, compiled the vmapped closed loop of 64
-    members in 73 s instead of 8 s on the CPU, and its gradient in 100 s instead of 30 s.) Without pivoting it needs A positive definite: a zero or
-    negative pivot gives inf or a wrong answer, not an error (under jit nothing can be
-    checked); the callers' matrices are a mass matrix plus a damping and J W J^T plus mu^2 I."""
+    members in 73 s instead of 8 s on the CPU, and its gradient in 100 s instead of 30 s.)
+    Without pivoting it needs A positive definite: a zero or negative pivot gives inf or a
+    wrong answer, not an error (under jit nothing can be checked); the callers' matrices are
+    a mass matrix plus a damping and J W J^T plus mu^2 I."""
     A, b = jnp.asarray(A), jnp.asarray(b)
     n = A.shape[-1]
     if A.shape != (n, n) or b.ndim not in (1, 2) or b.shape[0] != n:
