@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -154,7 +155,7 @@ def test_target_verdicts_use_the_matching_rows():
     assert "6 s (CPU target <= 5 s: MISSED)" in first[1]
 
 
-def test_fast_path_targets_use_the_rows_of_one_run():
+def test_fast_path_targets_use_the_rows_of_one_run(monkeypatch):
     """The fast path's lines: its ratio to the reference step and to the MuJoCo C + NumPy
     reference of the same run, its compile time, and XLA's per-member-step counts averaged
     over one logged and nine unlogged steps."""
@@ -189,6 +190,11 @@ def test_fast_path_targets_use_the_rows_of_one_run():
     )
     # (6e4 + 9 * 3.7e4) / 10 = 3.93e4 flops, (3.4e4 + 9 * 2.2e4) / 10 = 2.32e4 bytes
     assert "3.93e+04 flops, 2.32e+04 bytes (target <= 4e+04 bytes: met)" in text
+    # on a GPU the compile target (the CPU's) is not judged, nor the CPU reference ratio
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    on_gpu = "\n".join(bench.targets(sections))
+    assert "compile 20 s (the 15 s target is the CPU's: n/a)" in on_gpu
+    assert "target <= 15 s" not in on_gpu and "CPU target >= 2" not in on_gpu
     assert "the reference step: 3.12e+04 flops" in text and "not above it: MISSED" in text
 
 

@@ -225,10 +225,13 @@ def _fast_path_targets(roll, best_ref, steps, gpu) -> list[str]:
                 f"/s, {best_ref['threads']} processes; CPU target >= 2 at 1024: "
                 f"{'met' if ratio >= 2 else 'MISSED'})"
             )
-        line += (
-            f"; compile {r['compile_s']:.3g} s (target <= 15 s: "
-            f"{'met' if r['compile_s'] <= 15 else 'MISSED'})"
-        )
+        if gpu:  # the compile target is the CPU's (issue 18: the 1024-member closed loop)
+            line += f"; compile {r['compile_s']:.3g} s (the 15 s target is the CPU's: n/a)"
+        else:
+            line += (
+                f"; compile {r['compile_s']:.3g} s (target <= 15 s: "
+                f"{'met' if r['compile_s'] <= 15 else 'MISSED'})"
+            )
         out.append(line)
     ref_rows = [r for r in steps if r["backend"] == "model"]
     for r in steps:
