@@ -291,7 +291,10 @@ def test_grad_profile_splits_the_gradient_by_pass():
     assert head["phase"] == "all" and head["steps"] == 10 and head["kernels_per_step"] >= 1
     passes = [r for r in rows[1:] if r["scope"] == "(all)"]
     parts = [r for r in rows[1:] if r["scope"] != "(all)"]
-    assert {r["phase"] for r in passes} == {"forward", "recompute", "backward"}
+    phases = {r["phase"] for r in passes}
+    assert (
+        {"forward", "recompute", "backward"} <= phases <= {"forward", "recompute", "backward", "-"}
+    )
     for group in (passes, parts):
         assert sum(r["device_us_per_step"] for r in group) == pytest.approx(
             head["device_us_per_step"]

@@ -135,7 +135,8 @@ def grad_profile(backend: str, n: int, duration: float, remat: str = "step", top
     """Where the tuning loss's gradient (the program of the grad part: value_and_grad through
     the reference rollouts of n bench members for `duration` s) spends its time, per control
     step, split by pass (`xla_program.pass_of`: the forward pass, the checkpointed steps run
-    again, the backward pass), named scope and kind of op; against `rollout_profile`'s
+    again, the backward pass; "-" for what the trace does not name after an op), named scope
+    and kind of op; against `rollout_profile`'s
     forward step, the "why" of the gradient's ratio to the forward. The first row sums it up
     (wall and device time and kernels per control step); the others are the `top` largest
     (pass, scope, op) keys and the rest."""
@@ -163,7 +164,8 @@ def grad_profile(backend: str, n: int, duration: float, remat: str = "step", top
             share=1.0,
         )
     ]
-    for pass_ in ("forward", "recompute", "backward"):  # the passes summed up
+    # the passes summed up; "-": work not named after an HLO op (a CUDA graph, a copy)
+    for pass_ in ("forward", "recompute", "backward", "-"):
         keys = [k for k in total if k[0] == pass_]
         if keys:
             rows.append(
