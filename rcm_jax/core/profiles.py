@@ -100,8 +100,7 @@ def no_force(dtype: DTypeLike | None = None) -> ForceProfile:
     """The zero `ForceProfile`: every field 0 ((3,) N, N/s or () Hz, s leaves of `dtype`; None:
     JAX's default float); the other profiles start from it."""
     dtype = dtype or jax.dtypes.canonicalize_dtype(float)
-    # from NumPy arrays of the dtype: no program is compiled and run for them
-    z3, z = jnp.asarray(np.zeros(3, dtype), dtype), jnp.asarray(np.zeros((), dtype), dtype)
+    z3, z = _leaf(np.zeros(3), dtype), _leaf(0.0, dtype)
     return ForceProfile(z3, z3, z, z3, z, z3, z, z3, z, z)
 
 

@@ -188,14 +188,12 @@ def _lwr_geometry() -> _Geometry:
     """The LWR 4+ lengths the reachability check needs, read from the parameters and rounded
     to the micrometre, so that they (and the messages) do not depend on the precision the
     parameters were loaded in (float32: 0.3105 -> 0.31049999594688416)."""
-    p = lwr4plus()
-    # NumPy copies: indexing the arrays themselves would compile a program per operation
-    T_world_base, d = np.asarray(p.T_world_base), np.asarray(p.d)
-    tool = np.asarray(p.flange_length) + np.asarray(p.tool_length)  # as p.tool_offset
-    lengths = (T_world_base[2, 3], tool, d[2] + d[4])
+    # a NumPy copy: arithmetic on the JAX arrays would compile a program per operation
+    p = jax.tree_util.tree_map(np.asarray, lwr4plus())
+    lengths = (p.T_world_base[2, 3], p.tool_offset, p.d[2] + p.d[4])
     limits = (
-        tuple(round(float(x), 6) for x in np.asarray(p.q_min)),
-        tuple(round(float(x), 6) for x in np.asarray(p.q_max)),
+        tuple(round(float(x), 6) for x in p.q_min),
+        tuple(round(float(x), 6) for x in p.q_max),
     )
     return _Geometry(*(round(float(x), 6) for x in lengths), *limits)
 
