@@ -39,6 +39,7 @@ from rcm_jax.apps.runtime import (
 )
 from rcm_jax.core.dynamics import (
     MassMatrixPass,
+    MomentumPass,
     beta,
     coriolis_matrix,
     coriolis_torque,
@@ -49,6 +50,8 @@ from rcm_jax.core.dynamics import (
     mass_matrix_and_derivative,
     mass_matrix_dot_qd,
     mass_matrix_ne,
+    mass_times,
+    momentum_and_derivative,
     rnea,
 )
 from rcm_jax.core.kinematics import (
@@ -191,7 +194,9 @@ __all__ = [
     "mass_matrix_and_derivative",
     "mass_matrix_dot_qd",
     "mass_matrix_ne",
+    "mass_times",
     "matmul_precision",
+    "momentum_and_derivative",
     "no_contact",
     "no_force",
     "observer_init",
@@ -238,6 +243,7 @@ __all__ = [
     "MassMatrixPass",
     "Metrics",
     "Models",
+    "MomentumPass",
     "ObserverState",
     "RCMGains",
     "RCMInfo",

@@ -115,6 +115,8 @@ SIGNATURES = {
     "crba": (("q",), "(7, 7) kg*m^2"),
     "mass_matrix_and_derivative": (("q", "qd"), "MassMatrixPass"),
     "mass_matrix_dot_qd": (("q", "qd"), "(7,) N*m"),
+    "mass_times": (("q", "v"), "(7,)"),
+    "momentum_and_derivative": (("q", "qd"), "MomentumPass"),
     "coriolis_matrix": (("q", "qd"), "(7, 7) kg*m^2/s"),
     "beta": (("q", "qd"), "(7,) N*m"),
     "forward_dynamics": (

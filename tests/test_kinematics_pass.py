@@ -119,13 +119,52 @@ def test_mass_matrix_pass_gives_b_and_its_derivative_along_qd(params, states):
         )
 
 
-def test_observer_given_the_mass_pass_equals_the_observer_without_it(params, states):
+def test_momentum_pass_gives_b_qd_and_its_derivative(params, states):
+    """p = B qd against CRBA; p_dot = Bdot qd against the central difference of B along qd
+    times qd (h = 1e-6 s) and against the matrix pass; B u by `mass_times` against CRBA and
+    against Newton-Euler without velocity, gravity and friction."""
+    q, qd, u = states
+    h = 1e-6
+    zero, g0 = jnp.zeros(7), jnp.zeros(3)
+    for i in range(N):
+        m = dynamics.momentum_and_derivative(params, q[i], qd[i])
+        B = np.asarray(rcm_jax.crba(params, q[i]))
+        np.testing.assert_allclose(np.asarray(m.p), B @ np.asarray(qd[i]), rtol=0, atol=1e-13)
+        fd = (rcm_jax.crba(params, q[i] + h * qd[i]) - rcm_jax.crba(params, q[i] - h * qd[i])) / (
+            2 * h
+        )
+        np.testing.assert_allclose(np.asarray(m.p_dot), np.asarray(fd @ qd[i]), rtol=0, atol=1e-7)
+        mass = dynamics.mass_matrix_and_derivative(params, q[i], qd[i])
+        np.testing.assert_allclose(
+            np.asarray(m.p_dot), np.asarray(mass.Bdot @ qd[i]), rtol=0, atol=1e-12
+        )
+        Bu = dynamics.mass_times(params, q[i], u[i], kin=m.kin)
+        np.testing.assert_allclose(np.asarray(Bu), B @ np.asarray(u[i]), rtol=0, atol=1e-12)
+        ne = rcm_jax.rnea(params, q[i], zero, u[i], g0, friction=False)
+        np.testing.assert_allclose(np.asarray(Bu), np.asarray(ne), rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(
+            np.asarray(Bu), np.asarray(dynamics.mass_times(params, q[i], u[i]))
+        )
+    with pytest.raises(ValueError, match="v"):
+        dynamics.mass_times(params, q[0], jnp.zeros(6))
+
+
+@pytest.mark.parametrize(
+    ("argument", "make_pass"),
+    [
+        ("mass", dynamics.mass_matrix_and_derivative),
+        ("momentum", dynamics.momentum_and_derivative),
+    ],
+)
+def test_observer_given_a_pass_equals_the_observer_without_it(params, states, argument, make_pass):
+    """The observer reading the caller's pass (the matrices B, Bdot, or the products B qd,
+    Bdot qd) equals the observer computing its own."""
     q, qd, tau = states
     K0 = jnp.full(7, 20.0)
     state = observer.observer_init(params, q[0], qd[0])
     for i in range(N):
-        mass = dynamics.mass_matrix_and_derivative(params, q[i], qd[i])
-        shared = observer.observer_update(params, K0, state, q[i], qd[i], tau[i], 1e-3, mass=mass)
+        given = {argument: make_pass(params, q[i], qd[i])}
+        shared = observer.observer_update(params, K0, state, q[i], qd[i], tau[i], 1e-3, **given)
         alone = observer.observer_update(params, K0, state, q[i], qd[i], tau[i], 1e-3)
         for a, b in zip(shared, alone, strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)

@@ -181,6 +181,66 @@ def mass_matrix_and_derivative(params: ArmParams, q: ArrayLike, qd: ArrayLike) -
     return MassMatrixPass(kin, B, Bdot)
 
 
+def mass_times(
+    params: ArmParams, q: ArrayLike, v: ArrayLike, kin: Kinematics | None = None
+) -> jax.Array:
+    """B(q) v without forming B: O(n) in the links, where `crba` is O(n^2).
+
+    With the base-frame joint motion axes `s_j` of `crba`, link k accelerates with the spatial
+    acceleration `a_k = sum_{j <= k} s_j v_j` (no velocity, no gravity), carries the spatial
+    force `I_k a_k`, and `(B v)_i = s_i . sum_{k >= i} I_k a_k`: `rnea(q, 0, v)` without
+    gravity and friction, as two cumulative sums. The same `sum_j s_i^T I^c_max(i,j) s_j v_j`
+    as `crba(q) @ v`, to rounding.
+
+    q: (7,) rad; v: (7,) (rad/s^2 for a torque, rad/s for a momentum); kin: the kinematics
+    pass at q, if the caller has it. Returns (7,), B v (N*m, or N*m*s).
+    """
+    v = check_shape("v", v, (7,))
+    with jax.named_scope("mass_times"):
+        k = kinematics_of(params, q, kin)
+        z, c, inertia = k.axes, k.coms, k.inertias
+        z_o = jnp.cross(k.joint_origins, z)  # linear part of s_j: o_{j-1} x z_{j-1}
+        alpha = jnp.cumsum(v[:, None] * z, axis=0)  # (7, 3) angular acceleration of link k
+        a_o = jnp.cumsum(v[:, None] * z_o, axis=0)  # (7, 3) of link k's point at the base origin
+        force = params.mass[:, None] * (a_o + jnp.cross(alpha, c))  # (7, 3) N
+        moment = jnp.sum(inertia * alpha[:, None, :], axis=-1) + jnp.cross(c, force)  # about 0
+        force = jnp.cumsum(force[::-1], axis=0)[::-1]  # links k >= i
+        moment = jnp.cumsum(moment[::-1], axis=0)[::-1]
+        return jnp.sum(z * moment, axis=-1) + jnp.sum(z_o * force, axis=-1)
+
+
+class MomentumPass(NamedTuple):
+    """The generalized momentum B(q) qd and its time derivative Bdot qd, with the kinematics
+    pass at q they came from (`momentum_and_derivative`).
+
+    kin: the `Kinematics` pass at q (base frame). p: (7,) N*m*s, B(q) qd.
+    p_dot: (7,) N*m, Bdot(q, qd) qd (qd held: the derivative of B along qd, times qd).
+    """
+
+    kin: Kinematics
+    p: jax.Array
+    p_dot: jax.Array
+
+
+def momentum_and_derivative(params: ArmParams, q: ArrayLike, qd: ArrayLike) -> MomentumPass:
+    """B(q) qd, Bdot(q, qd) qd and the kinematics pass at q in one forward-mode pass (`jax.jvp`
+    of kinematics + `mass_times` along qd): what the momentum observer and a computed-torque
+    controller read (with `mass_times` for B u), without the matrices of
+    `mass_matrix_and_derivative`.
+
+    q: (7,) rad; qd: (7,) rad/s. Returns `MomentumPass` (p (7,) N*m*s, p_dot (7,) N*m).
+    """
+    q = check_shape("q", q, (7,))
+    qd = check_shape("qd", qd, (7,))
+
+    def kin_and_p(x):
+        k = kinematics(params, x)
+        return k, mass_times(params, x, qd, kin=k)
+
+    (kin, p), (_, p_dot) = jax.jvp(kin_and_p, (q,), (qd,))
+    return MomentumPass(kin, p, p_dot)
+
+
 def mass_matrix_dot_qd(params: ArmParams, q: ArrayLike, qd: ArrayLike) -> jax.Array:
     """Bdot(q, qd) qd, by forward-mode differentiation `jax.jvp` of B along qd.
 

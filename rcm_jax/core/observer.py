@@ -16,7 +16,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from rcm_jax.core.dynamics import MassMatrixPass, crba, mass_matrix_and_derivative, rnea
+from rcm_jax.core.dynamics import (
+    MassMatrixPass,
+    MomentumPass,
+    crba,
+    mass_matrix_and_derivative,
+    rnea,
+)
 from rcm_jax.core.params import ArmParams
 from rcm_jax.core.small import mm, spd_solve
 
@@ -64,6 +70,7 @@ def observer_update(
     B: ArrayLike | None = None,
     n: ArrayLike | None = None,
     mass: MassMatrixPass | None = None,
+    momentum: MomentumPass | None = None,
 ) -> ObserverState:
     """One sample of the observer.
 
@@ -76,16 +83,21 @@ def observer_update(
         mass: `mass_matrix_and_derivative(params, q, qd)` (the kinematics pass, B and Bdot at
         this sample) if the caller has it; a closed loop computes it once for its joint
         controller and the observer.
+        momentum: `momentum_and_derivative(params, q, qd)` (the kinematics pass, B qd and
+        Bdot qd) instead of `mass`: the same residual without the matrices.
     Returns:
         the new `ObserverState`; its `r` (7,) N*m is the residual of this sample,
         `K0 (B qd - p_hat)`, and its `p_hat` (7,) N*m*s the momentum estimate for the next.
     """
     with jax.named_scope("momentum_observer"):
-        mass = mass_matrix_and_derivative(params, q, qd) if mass is None else mass
-        B = mass.B if B is None else B
-        r = K0 * (mm(B, qd) - state.p_hat)
-        n = rnea(params, q, qd, jnp.zeros_like(q), kin=mass.kin) if n is None else n
-        beta_q = n - mm(mass.Bdot, qd)  # eq. 4.10: beta = n - Bdot qd
+        if momentum is not None:
+            kin, p, p_dot = momentum
+        else:
+            mass = mass_matrix_and_derivative(params, q, qd) if mass is None else mass
+            kin, p, p_dot = mass.kin, mm(mass.B if B is None else B, qd), mm(mass.Bdot, qd)
+        r = K0 * (p - state.p_hat)
+        n = rnea(params, q, qd, jnp.zeros_like(q), kin=kin) if n is None else n
+        beta_q = n - p_dot  # eq. 4.10: beta = n - Bdot qd
         p_hat = state.p_hat + dt * (tau - beta_q + r)
         return ObserverState(p_hat, r)
 

@@ -28,9 +28,10 @@ by differences); the compensation and the reaction always read the unfiltered on
 
 Each configuration's kinematics is computed once per step (`rcm_jax.core.kinematics.kinematics`):
 the reference chain q_d (read by the RCM law), the measurement q_meas (one forward-mode pass gives
-its kinematics, B and Bdot, which the joint controller, the observer and the force estimate
-share), and the simulated arm at the step's start (read by the external force, the first physics
-substep and the log row).
+its kinematics, B qd and Bdot qd, which the joint controller, the observer and the force estimate
+share; the controller's B u comes from `mass_times` on the same pass, so the step forms no mass
+matrix but the simulated arm's), and the simulated arm at the step's start (read by the external
+force, the first physics substep and the log row).
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 from rcm_jax.core import profiles
-from rcm_jax.core.dynamics import mass_matrix_and_derivative, rnea
+from rcm_jax.core.dynamics import mass_times, momentum_and_derivative, rnea
 from rcm_jax.core.integrate import kahan_add
 from rcm_jax.core.kinematics import (
     Kinematics,
@@ -410,7 +411,7 @@ def control_step(
     on_arm = sc.rcm_feedback == "measured"
     if on_arm:
         with jax.named_scope("joint_controller"):
-            meas = mass_matrix_and_derivative(nominal, q_meas, qd_meas)  # kinematics, B, Bdot
+            meas = momentum_and_derivative(nominal, q_meas, qd_meas)  # kin, B qd, Bdot qd
         xdot, _ = rcm_control(nominal, sc.gains, q_meas, s.lam, target, sc.options, kin=meas.kin)
     else:
         xdot, _ = rcm_control(nominal, sc.gains, s.q_d, s.lam, target, sc.options)
@@ -418,9 +419,10 @@ def control_step(
     # --- computed-torque joint controller on the nominal model
     with jax.named_scope("joint_controller"):
         if not on_arm:
-            meas = mass_matrix_and_derivative(nominal, q_meas, qd_meas)  # kinematics, B, Bdot
+            meas = momentum_and_derivative(nominal, q_meas, qd_meas)  # kin, B qd, Bdot qd
         n = rnea(nominal, q_meas, qd_meas, jnp.zeros_like(q_meas), kin=meas.kin)
-        tau = mm(meas.B, sc.K_P * (q_d - q_meas) + sc.K_D * (xdot[:7] - qd_meas)) + n
+        u = sc.K_P * (q_d - q_meas) + sc.K_D * (xdot[:7] - qd_meas)
+        tau = mass_times(nominal, q_meas, u, kin=meas.kin) + n
         if sc.compensation != "none":
             tau = tau - sc.K_comp * compensation_torque(sc, meas.kin, s)
     # --- environment and physics
@@ -428,7 +430,7 @@ def control_step(
     f_world, p_local, st_true = external_force(sc, models.true, kin_true, s.qd, s.lam, t)
     q, qd = PHYSICS[sc.backend](models, sc, s.q, s.qd, tau, f_world, p_local, kin=kin_true)
     # --- observer on this period's measurement and torque, and force estimate
-    obs = observer_update(nominal, sc.K_0, s.observer, q_meas, qd_meas, tau, dt, n=n, mass=meas)
+    obs = observer_update(nominal, sc.K_0, s.observer, q_meas, qd_meas, tau, dt, n=n, momentum=meas)
     r_f = reported_residual(sc, s, obs.r)
     R_wb = nominal.T_world_base[:3, :3]
 
