@@ -144,6 +144,88 @@ def test_forward_dynamics_matches_pinocchio_aba_with_external_force(params, stat
         assert_rel(qdd[k], ref, RTOL_PIN, f"aba state {k}")
 
 
+def test_forward_dynamics_derivatives_match_pinocchio_aba_derivatives(params, states, pin_model):
+    """d qdd / d(q, qd, tau) of forward_dynamics (its implicit derivative through Newton-Euler,
+    forward and reverse mode) against Pinocchio's computeABADerivatives."""
+    model, data = pin_model
+    q, qd, _ = states
+    tau = np.random.default_rng(8).uniform(-20, 20, q.shape)
+
+    def fd(a, b, c):
+        return rcm_jax.forward_dynamics(params, a, b, c)
+
+    jf = jax.jit(jax.vmap(jax.jacfwd(fd, argnums=(0, 1, 2))))
+    jr = jax.jit(jax.vmap(jax.jacrev(fd, argnums=(0, 1, 2))))
+    n = 6
+    ours_f = [np.asarray(x) for x in jf(q[:n], qd[:n], tau[:n])]
+    ours_r = [np.asarray(x) for x in jr(q[:n], qd[:n], tau[:n])]
+    for k in range(n):
+        ref = pin.computeABADerivatives(model, data, q[k], qd[k], tau[k])
+        for name, a, b, r in zip(("q", "qd", "tau"), ours_f, ours_r, ref, strict=True):
+            r = np.asarray(r)
+            assert np.abs(r).max() > 1.0, name
+            assert_rel(a[k], r, RTOL_PIN, f"jacfwd d qdd / d {name}, state {k}")
+            assert_rel(b[k], r, RTOL_PIN, f"jacrev d qdd / d {name}, state {k}")
+
+
+def _explicit_forward_dynamics(params, q, qd, tau, f, point, damping):
+    """The forward dynamics written out (CRBA, LAPACK's solve, J^T f), differentiated by JAX
+    through every operation: the oracle of forward_dynamics's implicit derivative."""
+    J = rcm_jax.geometric_jacobian(params, q, link=7, point_local=point)[:3]
+    rhs = tau - rcm_jax.rnea(params, q, qd, jnp.zeros(7)) + J.T @ f
+    return jnp.linalg.solve(rcm_jax.crba(params, q) + jnp.diag(damping), rhs)
+
+
+def test_forward_dynamics_implicit_derivative_equals_the_explicit_one(params, states):
+    """Every input's derivative (the state, the torque, the force and its point, the implicit
+    damping and every parameter; an inertia's by its symmetric part, the only physical
+    directions) equals JAX's derivative of the written-out forward dynamics, in forward and
+    reverse mode, second order included; and a central difference along all inputs at once."""
+    q, qd, _ = (np.asarray(x[3]) for x in states)
+    rng = np.random.default_rng(9)
+    tau, f = rng.uniform(-20, 20, 7), np.array([3.0, -2.0, 5.0])
+    point, damping = np.array([0.01, -0.02, 0.308]), rng.uniform(1e-3, 1e-2, 7)
+    pf = params.replace(viscous_friction=jnp.asarray(rng.uniform(0.1, 1.0, 7)))
+    args = (pf, *(jnp.asarray(x) for x in (q, qd, tau, f, point, damping)))
+
+    def ours(p, q, qd, tau, f, point, damping):
+        return rcm_jax.forward_dynamics(p, q, qd, tau, f, 7, point, implicit_damping=damping)
+
+    np.testing.assert_allclose(ours(*args), _explicit_forward_dynamics(*args), atol=1e-11)
+    argnums = tuple(range(7))
+    sym = lambda x: 0.5 * (x + np.swapaxes(x, -1, -2))  # noqa: E731
+    names = ("q", "qd", "tau", "f", "point", "damping")
+    for mode in (jax.jacfwd, jax.jacrev):
+        mine = mode(ours, argnums=argnums)(*args)
+        ref = mode(_explicit_forward_dynamics, argnums=argnums)(*args)
+        # the parameters' cotangents come in the (7, ...) layout of jacfwd/jacrev: last axes
+        mine_p, ref_p = mine[0], ref[0]
+        for name in ("a", "alpha", "d", "mass", "com", "viscous_friction", "T_world_base"):
+            a, b = np.asarray(getattr(mine_p, name)), np.asarray(getattr(ref_p, name))
+            assert np.abs(b).max() > 1e-3, name
+            assert_rel(a, b, 1e-10, f"{mode.__name__} d qdd / d params.{name}")
+        a, b = np.asarray(mine_p.inertia), np.asarray(ref_p.inertia)
+        assert_rel(sym(a), sym(b), 1e-10, f"{mode.__name__} d qdd / d params.inertia (symmetric)")
+        if mode is jax.jacrev:  # a gradient with respect to an inertia is symmetric
+            np.testing.assert_allclose(a, sym(a), atol=1e-9 * np.abs(a).max())
+        for name, a, b in zip(names, mine[1:], ref[1:], strict=True):
+            assert_rel(a, b, 1e-10, f"{mode.__name__} d qdd / d {name}")
+    H = jax.hessian(lambda x: ours(args[0], x, *args[2:]) @ tau)(args[1])
+    H_ref = jax.hessian(lambda x: _explicit_forward_dynamics(args[0], x, *args[2:]) @ tau)(args[1])
+    assert_rel(H, H_ref, 1e-9, "second derivative in q")
+    # central difference along one direction of all state-like inputs together
+    dirs = [jnp.asarray(rng.normal(size=np.shape(x))) for x in args[1:]]
+    w = jnp.asarray(rng.normal(size=7))
+
+    def along(t):
+        return ours(args[0], *(x + t * d for x, d in zip(args[1:], dirs, strict=True))) @ w
+
+    g = jax.grad(along)(0.0)
+    h = 1e-6
+    assert abs(g) > 1.0
+    np.testing.assert_allclose(g, (along(h) - along(-h)) / (2 * h), rtol=1e-6)
+
+
 # --------------------------------------------------------------------------- structure
 
 
@@ -357,6 +439,21 @@ def test_grad_of_spd_solve_matches_central_differences():
 
     t = jnp.array([0.3, -0.7, 1.1])
     grad = np.asarray(jax.grad(f)(t))
+    # and its Jacobians (implicit: one more substitution) equal LAPACK's solve differentiated,
+    # A's upper triangle ignored in the derivative as in the value
+    A = jnp.asarray(X @ X.T + np.eye(7))
+    garbage = jnp.tril(A) + jnp.triu(jnp.asarray(Y), 1)
+    B = jnp.asarray(rng.normal(size=(7, 3)))
+
+    def lapack(M, b):
+        return jnp.linalg.solve(jnp.tril(M) + jnp.tril(M, -1).T, b)
+
+    for mode in (jax.jacfwd, jax.jacrev):
+        for b in (B, B[:, 0]):
+            ours, ref = mode(spd_solve, (0, 1))(garbage, b), mode(lapack, (0, 1))(garbage, b)
+            for a, r in zip(ours, ref, strict=True):
+                np.testing.assert_allclose(a, r, rtol=0, atol=1e-12 * np.abs(r).max())
+                assert np.abs(r).max() > 1e-3
     h = 1e-6
     fd = np.array([(f(t + h * e) - f(t - h * e)) / (2 * h) for e in np.eye(3)])
     np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8)

@@ -660,8 +660,8 @@ def test_contact_with_zero_stiffness_exerts_no_force():
 
 @pytest.mark.slow
 def test_nested_checkpointing_gives_the_same_gradient():
-    """remat="sample" (checkpoint each logged sample around per-step checkpoints) only trades
-    memory for recomputation: its gradient equals the one without checkpointing."""
+    """remat="sample" (checkpoint each logged sample around per-step checkpoints) and "step"
+    only trade memory for recomputation: their gradients equal the one without checkpointing."""
     sc = make_scenario(
         {
             "task": {"q0": list(Q_CONV)},
@@ -681,5 +681,9 @@ def test_nested_checkpointing_gives_the_same_gradient():
     g_nested = jax.jit(jax.grad(lambda k: loss(k, "sample")))(sc.K_0)
     assert np.max(np.abs(np.asarray(g_plain))) > 0
     np.testing.assert_allclose(np.asarray(g_nested), np.asarray(g_plain), rtol=1e-10, atol=1e-14)
+    # the per-step checkpoint alone, which keeps the linear systems' factors ("ldl") and
+    # recomputes the rest
+    g_step = jax.jit(jax.grad(lambda k: loss(k, "step")))(sc.K_0)
+    np.testing.assert_allclose(np.asarray(g_step), np.asarray(g_plain), rtol=1e-10, atol=1e-14)
     with pytest.raises(ValueError, match="remat: expected"):
         sim.rollout(sim.models_for(*inputs, sc), sc, remat="every")

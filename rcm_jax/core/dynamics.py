@@ -12,6 +12,7 @@ configuration computes its kinematics once; without it, the kernel computes it.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -20,7 +21,7 @@ from jax.typing import ArrayLike
 
 from rcm_jax.core.kinematics import Kinematics, kinematics, kinematics_of, point_jacobian
 from rcm_jax.core.params import ArmParams, check_shape
-from rcm_jax.core.small import mm, spd_solve
+from rcm_jax.core.small import ldl_factor, ldl_substitute, mm, spd_solve
 
 
 def rnea(
@@ -307,18 +308,77 @@ def forward_dynamics(
         qdd: (7,) rad/s^2.
     """
     q = check_shape("q", q, (7,))
+    qd = check_shape("qd", qd, (7,))
     tau = check_shape("tau", tau, (7,))
-    kin = kinematics_of(params, q, kin)
-    rhs = tau - rnea(params, q, qd, jnp.zeros_like(q), gravity, kin=kin)
+    if gravity is not None:
+        gravity = check_shape("gravity", gravity, (3,))
+    if implicit_damping is not None:
+        implicit_damping = check_shape("implicit_damping", implicit_damping, (7,))
     if f_ext is not None:
         f_ext = check_shape("f_ext", f_ext, (3,))
-        T = kin.frames[link]
-        if point_local is None:
-            point = T[:3, 3]
-        else:
-            point = mm(T[:3, :3], check_shape("point_local", point_local, (3,))) + T[:3, 3]
-        rhs = rhs + mm(point_jacobian(kin.frames, link, point)[:3].T, f_ext)
+        if point_local is not None:
+            point_local = check_shape("point_local", point_local, (3,))
+    kin = kinematics_of(params, q, kin)
+    return _forward_dynamics(
+        link, params, q, qd, tau, f_ext, point_local, gravity, implicit_damping, kin
+    )
+
+
+def _external_torque(link, f_ext, point_local, kin):
+    """J^T f_ext (7,) N*m of a base-frame force (3,) N at `point_local` of DH frame `link`
+    (None: its origin)."""
+    T = kin.frames[link]
+    point = T[:3, 3] if point_local is None else mm(T[:3, :3], point_local) + T[:3, 3]
+    return mm(point_jacobian(kin.frames, link, point)[:3].T, f_ext)
+
+
+def _fd_system(link, params, q, qd, tau, f_ext, point_local, gravity, damping, kin):
+    """(B + h D (7, 7), tau - rnea(q, qd, 0) + J^T f_ext (7,)) of `forward_dynamics`."""
+    rhs = tau - rnea(params, q, qd, jnp.zeros_like(q), gravity, kin=kin)
+    if f_ext is not None:
+        rhs = rhs + _external_torque(link, f_ext, point_local, kin)
     B = crba(params, q, kin=kin)
-    if implicit_damping is not None:
-        B = B + jnp.diag(implicit_damping)
-    return spd_solve(B, rhs)
+    return (B if damping is None else B + jnp.diag(damping)), rhs
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _forward_dynamics(link, params, q, qd, tau, f_ext, point_local, gravity, damping, kin):
+    return spd_solve(
+        *_fd_system(link, params, q, qd, tau, f_ext, point_local, gravity, damping, kin)
+    )
+
+
+def _symmetric(x):
+    return 0.5 * (x + jnp.swapaxes(x, -1, -2))
+
+
+@_forward_dynamics.defjvp
+def _forward_dynamics_jvp(link, primals, tangents):
+    """Implicit derivative: qdd solves `F = rnea(q, qd, qdd) + h D qdd - tau - J^T f = 0`, so
+    `dqdd = -(B + h D)^-1 dF` with dF the derivative of F at the solution qdd held fixed
+    (one Newton-Euler pass; no derivative of CRBA nor of the factorisation).
+
+    Newton-Euler and CRBA read an inertia tensor alike only where it is symmetric, so the
+    tangents of the inertias (`params.inertia`, `kin.inertias`) enter by their symmetric part:
+    along every symmetric direction this is the derivative of the primal, and a gradient with
+    respect to an inertia is the symmetric part of the primal's."""
+    dparams, dkin = tangents[0], tangents[-1]
+    tangents = (
+        dparams.replace(inertia=_symmetric(dparams.inertia)),
+        *tangents[1:-1],
+        dkin._replace(inertias=_symmetric(dkin.inertias)),
+    )
+    A, rhs = _fd_system(link, *primals)
+    L, d = ldl_factor(A)
+    qdd = ldl_substitute(L, d, rhs)
+
+    def residual(params, q, qd, tau, f_ext, point_local, gravity, damping, kin):
+        F = rnea(params, q, qd, qdd, gravity, kin=kin) - tau
+        if damping is not None:
+            F = F + damping * qdd
+        if f_ext is not None:
+            F = F - _external_torque(link, f_ext, point_local, kin)
+        return F
+
+    _, dF = jax.jvp(residual, primals, tangents)
+    return qdd, -ldl_substitute(L, d, dF)

@@ -13,7 +13,13 @@ differently in different fusions). Under `vmap` the batch axis is added as by `@
 of the step (the mass matrix, the damped least-squares system of the RCM law, the force
 estimate's normal equations) by an unrolled LDL^T factorisation. A general `solve` is a pivoted
 LU library call: on a GPU several kernels that XLA cannot fuse nor capture in its CUDA graphs
-(which it then splits around them), and its gradient more of them.
+(which it then splits around them), and its gradient more of them. Its derivatives are
+implicit (`jax.custom_jvp`, `dx = A^-1 (db - dA x)`), so reverse mode substitutes once more with
+the same factors instead of transposing the factorisation; `ldl_factor` names the factors
+"ldl" (`jax.ad_checkpoint.checkpoint_name`) for checkpoint policies that keep them (the
+rollout's, `rcm_jax.loop.sim.rollout`). Measured on an H100 (`results/bench/gpu.md`, reports
+AH-AI), the tuning gradient at 16384 members ran 1.11x faster with this solve's implicit
+derivative, 1.15x with `forward_dynamics`'s too, 1.18x with the factors kept.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name
 from jax.typing import ArrayLike
 
 
@@ -39,23 +46,13 @@ def mm(a: ArrayLike, b: ArrayLike) -> jax.Array:
     return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
 
 
-def spd_solve(A: ArrayLike, b: ArrayLike) -> jax.Array:
-    """`A^-1 b` for a small symmetric positive definite A (n, n) (only its lower triangle is
-    read) and b (n,) or (n, k), by an LDL^T factorisation without pivoting, unrolled over the
-    n columns: each column a rank-one update of the whole matrix and each substitution step a
-    whole-vector update, under constant masks, so XLA sees n short chains of elementwise
-    arithmetic and small sums. (`rcm_jax.core.scalar.ldl_solve`, the same factorisation entry
-    by entry for the fast path's batch-last scalars, compiled the vmapped closed loop of 64
-    members in 73 s instead of 8 s on the CPU, and its gradient in 100 s instead of 30 s.)
-    Without pivoting it needs A positive definite: a zero or negative pivot gives inf or a
-    wrong answer, not an error (under jit nothing can be checked); the callers' matrices are
-    a mass matrix plus a damping and J W J^T plus mu^2 I."""
-    A, b = jnp.asarray(A), jnp.asarray(b)
+def ldl_factor(A: ArrayLike) -> tuple[jax.Array, jax.Array]:
+    """(L, d) of `A = (I + L) diag(d) (I + L)^T` for a small symmetric positive definite A (n, n)
+    (only its lower triangle is read): L (n, n) strictly lower, d (n,), by an LDL^T factorisation
+    without pivoting, unrolled over the n columns (each column a rank-one update of the whole
+    matrix under constant masks, so XLA sees n short chains of elementwise arithmetic)."""
+    A = jnp.asarray(A)
     n = A.shape[-1]
-    if A.shape != (n, n) or b.ndim not in (1, 2) or b.shape[0] != n:
-        raise ValueError(
-            f"spd_solve: expected A (n, n) and b (n,) or (n, k), got {A.shape}, {b.shape}"
-        )
     below = np.tril(np.ones((n, n), bool), -1)  # below[i, j]: i > j
     S, cols, d = A, [], []
     for j in range(n):
@@ -65,12 +62,62 @@ def spd_solve(A: ArrayLike, b: ArrayLike) -> jax.Array:
         S = S - jnp.outer(lj, c)  # only rows and columns > j are read from here on
         cols.append(lj)
         d.append(dj)
-    L = jnp.stack(cols, axis=1)  # strictly lower
+    return checkpoint_name(jnp.stack(cols, axis=1), "ldl"), checkpoint_name(jnp.stack(d), "ldl")
+
+
+def ldl_substitute(L: ArrayLike, d: ArrayLike, b: ArrayLike) -> jax.Array:
+    """`A^-1 b` from `ldl_factor(A) = (L, d)`, b (n,) or (n, k): the two triangular
+    substitutions, each step a whole-vector update. Linear in b (so its transpose, the
+    reverse-mode pass of a solve, is the same substitution of the symmetric A)."""
+    L, d, b = jnp.asarray(L), jnp.asarray(d), jnp.asarray(b)
+    n = L.shape[-1]
     y = b if b.ndim == 2 else b[:, None]
-    for j in range(n):  # L y = b, column by column
+    for j in range(n):  # (I + L) y = b, column by column
         y = y - L[:, j, None] * y[j]
-    z = y / jnp.stack(d)[:, None]
-    x = z
-    for j in reversed(range(n)):  # L^T x = z: row j from the rows below it
+    x = y / d[:, None]
+    for j in reversed(range(n)):  # (I + L)^T x = z: row j from the rows below it
         x = x - jnp.asarray(np.eye(n)[:, j, None], x.dtype) * jnp.sum(L[:, j, None] * x, axis=0)
     return x if b.ndim == 2 else x[:, 0]
+
+
+def lower_symmetric(A: ArrayLike) -> jax.Array:
+    """The symmetric matrix that A's lower triangle (diagonal included) defines, (n, n)."""
+    A = jnp.asarray(A)
+    n = A.shape[-1]
+    below = np.tril(np.ones((n, n), bool), -1)
+    return jnp.where(below, A, jnp.where(below.T, A.T, A))
+
+
+def spd_solve(A: ArrayLike, b: ArrayLike) -> jax.Array:
+    """`A^-1 b` for a small symmetric positive definite A (n, n) (only its lower triangle is
+    read) and b (n,) or (n, k): `ldl_factor` and `ldl_substitute`. (`rcm_jax.core.scalar.
+    ldl_solve`, the same factorisation entry by entry for the fast path's batch-last scalars,
+    compiled the vmapped closed loop of 64 members in 73 s instead of 8 s on the CPU, and its
+    gradient in 100 s instead of 30 s.) Without pivoting it needs A positive definite: a zero
+    or negative pivot gives inf or a wrong answer, not an error (under jit nothing can be
+    checked); the callers' matrices are a mass matrix plus a damping and J W J^T plus mu^2 I.
+
+    Derivatives are implicit (`jax.custom_jvp`): `dx = A^-1 (db - dA x)` with the primal's
+    factors, dA read as `lower_symmetric` reads A, so reverse mode runs one more substitution
+    and an outer product instead of the transposed factorisation."""
+    A, b = jnp.asarray(A), jnp.asarray(b)
+    n = A.shape[-1]
+    if A.shape != (n, n) or b.ndim not in (1, 2) or b.shape[0] != n:
+        raise ValueError(
+            f"spd_solve: expected A (n, n) and b (n,) or (n, k), got {A.shape}, {b.shape}"
+        )
+    return _spd_solve(A, b)
+
+
+@jax.custom_jvp
+def _spd_solve(A, b):
+    return ldl_substitute(*ldl_factor(A), b)
+
+
+@_spd_solve.defjvp
+def _spd_solve_jvp(primals, tangents):
+    A, b = primals
+    dA, db = tangents
+    L, d = ldl_factor(A)
+    x = ldl_substitute(L, d, b)
+    return x, ldl_substitute(L, d, db - mm(lower_symmetric(dA), x))

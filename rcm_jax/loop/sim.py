@@ -89,8 +89,13 @@ def rollout(
     `rcm_jax.loop.progress` through `jax.debug.callback`. With `remat`,
     each control step is wrapped in `jax.checkpoint`, so reverse-mode memory grows with the
     horizon by one loop state per step instead of all the step's intermediates (`remat=True`
-    or "step"). `remat="sample"` also checkpoints each logged sample (nested checkpointing):
-    memory then grows by one state per logged sample, for one more forward pass in the gradient.
+    or "step"); the step's checkpoint also keeps the factors of its linear systems (the
+    simulated arm's mass matrix, the RCM law's and the force estimate's systems: about 110
+    numbers a member and step), whose derivatives are implicit, so that the backward pass does
+    not run CRBA and the factorisations again (on an H100 the gradient ran 1.02x faster with
+    them kept: `results/bench/gpu.md`, report AI). `remat="sample"` also checkpoints each
+    logged sample (nested checkpointing): memory then grows by one state per logged sample, for
+    one more forward pass in the gradient.
     (A policy that also keeps each step's matrix products, `jax.checkpoint_policies.
     dots_saveable`, recomputes less but ran slower on the CPU and on an H100, for 20x the
     memory: `results/bench/gpu.md`, report S.)
@@ -121,7 +126,12 @@ def _scan_rollout(state, step_fn, sc: Scenario, progress: bool, remat: bool | st
         raise ValueError(f"log_every ({sc.log_every}) must divide n_steps ({sc.n_steps})")
 
     if remat:
-        step_fn = jax.checkpoint(step_fn)
+        # the factors of the step's linear systems are kept: their derivatives are implicit
+        # (`core.small.spd_solve`, `core.dynamics.forward_dynamics`), so the backward pass reads
+        # only the factors, and keeping them spares it the mass matrix and the factorisations
+        step_fn = jax.checkpoint(
+            step_fn, policy=jax.checkpoint_policies.save_only_these_names("ldl")
+        )
 
     n_samples = sc.n_steps // sc.log_every
     every = max(1, n_samples // 50)
