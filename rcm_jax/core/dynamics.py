@@ -306,6 +306,12 @@ def forward_dynamics(
             torques, the contact Jacobian and B all read it.
     Returns:
         qdd: (7,) rad/s^2.
+
+    Derivatives (forward and reverse mode, any order) are implicit, through Newton-Euler at
+    the solution (`dqdd = -(B + h D)^-1 dF`, F = rnea(q, qd, qdd) + h D qdd - tau - J^T f), as
+    Pinocchio's ABA derivatives: reverse mode transposes one Newton-Euler pass, not CRBA and the
+    factorisation. An inertia tensor's tangent enters by its symmetric part, so a gradient with
+    respect to `params.inertia` is symmetric.
     """
     q = check_shape("q", q, (7,))
     qd = check_shape("qd", qd, (7,))
