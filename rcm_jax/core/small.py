@@ -83,9 +83,7 @@ def ldl_substitute(L: ArrayLike, d: ArrayLike, b: ArrayLike) -> jax.Array:
 def lower_symmetric(A: ArrayLike) -> jax.Array:
     """The symmetric matrix that A's lower triangle (diagonal included) defines, (n, n)."""
     A = jnp.asarray(A)
-    n = A.shape[-1]
-    below = np.tril(np.ones((n, n), bool), -1)
-    return jnp.where(below, A, jnp.where(below.T, A.T, A))
+    return jnp.where(np.tril(np.ones(A.shape, bool)), A, A.T)
 
 
 def spd_solve(A: ArrayLike, b: ArrayLike) -> jax.Array:

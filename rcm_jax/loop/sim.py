@@ -126,9 +126,7 @@ def _scan_rollout(state, step_fn, sc: Scenario, progress: bool, remat: bool | st
         raise ValueError(f"log_every ({sc.log_every}) must divide n_steps ({sc.n_steps})")
 
     if remat:
-        # the factors of the step's linear systems are kept: their derivatives are implicit
-        # (`core.small.spd_solve`, `core.dynamics.forward_dynamics`), so the backward pass reads
-        # only the factors, and keeping them spares it the mass matrix and the factorisations
+        # keeps the linear systems' factors ("ldl"; see `rollout`)
         step_fn = jax.checkpoint(
             step_fn, policy=jax.checkpoint_policies.save_only_these_names("ldl")
         )
