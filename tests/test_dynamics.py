@@ -106,6 +106,24 @@ def test_coriolis_matches_pinocchio(params, states, pin_model):
     assert_rel(_coriolis(params, q, qd), c_ref, RTOL_PIN, "coriolis_torque")
 
 
+def test_momentum_pass_matches_pinocchio(params, states, pin_model):
+    """`momentum_and_derivative` (the links' spatial momenta, no differentiation): p = B qd
+    against Pinocchio's CRBA, p_dot = Bdot qd = (C + C^T) qd against its Coriolis matrix
+    (`Bdot = C + C^T` for the Christoffel C); with the caller's kinematics pass the same."""
+    model, data = pin_model
+    q, qd, _ = states
+    for k in range(len(q)):
+        m = rcm_jax.momentum_and_derivative(params, q[k], qd[k])
+        B = _full_from_upper(pin.crba(model, data, q[k]))
+        C = pin.computeCoriolisMatrix(model, data, q[k], qd[k])
+        qdk = np.asarray(qd[k])
+        assert_rel(m.p, B @ qdk, RTOL_PIN, "B qd")
+        assert_rel(m.p_dot, (C + C.T) @ qdk, RTOL_PIN, "Bdot qd")
+        assert np.abs(C.T @ qdk).max() > 1e-2  # C^T qd is not negligible at these states
+        given = rcm_jax.momentum_and_derivative(params, q[k], qd[k], kin=m.kin)
+        np.testing.assert_array_equal(np.asarray(given.p_dot), np.asarray(m.p_dot))
+
+
 def test_gravity_matches_pinocchio(params, states, pin_model):
     model, data = pin_model
     q = states[0]
@@ -421,6 +439,29 @@ def test_spd_solve_equals_a_dense_solve_reading_the_lower_triangle_only():
         np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=0, atol=1e-12 * np.abs(x).max())
     with pytest.raises(ValueError, match="spd_solve: expected A"):
         spd_solve(jnp.eye(3), jnp.ones(4))
+
+
+def test_running_sum_forms_equal_cumsum_values_and_derivatives():
+    """core.small.running_sum (the links' sums of crba, mass_times and the momentum pass): the
+    platform's form and both of its forms (the CPU's cumsum, the GPU's triangular
+    multiply-and-sum, callable on any platform) equal NumPy's cumsum, forward and reverse, for
+    the step's shapes; their Jacobians equal the constant triangular matrix."""
+    from rcm_jax.core import small
+
+    rng = np.random.default_rng(5)
+    for shape in ((7, 3), (7, 6, 6), (7,)):
+        x = rng.normal(size=shape)
+        for reverse in (False, True):
+            ref = np.cumsum(x[::-1], axis=0)[::-1] if reverse else np.cumsum(x, axis=0)
+            for f in (small.running_sum, small._running_sum_cumsum, small._running_sum_triangular):
+                got = np.asarray(jax.jit(f, static_argnames="reverse")(jnp.asarray(x), reverse))
+                np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13)
+    T = np.tril(np.ones((7, 7)))
+    for reverse, M in ((False, T), (True, T.T)):
+        for f in (small._running_sum_cumsum, small._running_sum_triangular, small.running_sum):
+            for mode in (jax.jacfwd, jax.jacrev):
+                J = np.asarray(mode(lambda v, f=f, r=reverse: f(v, reverse=r))(jnp.ones(7)))
+                np.testing.assert_array_equal(J, M)
 
 
 def test_grad_of_spd_solve_matches_central_differences():

@@ -21,7 +21,7 @@ from jax.typing import ArrayLike
 
 from rcm_jax.core.kinematics import Kinematics, kinematics, kinematics_of, point_jacobian
 from rcm_jax.core.params import ArmParams, check_shape
-from rcm_jax.core.small import ldl_factor, ldl_substitute, mm, spd_solve
+from rcm_jax.core.small import ldl_factor, ldl_substitute, mm, running_sum, spd_solve
 
 
 def rnea(
@@ -140,7 +140,7 @@ def crba(params: ArmParams, q: ArrayLike, kin: Kinematics | None = None) -> jax.
         k = kinematics_of(params, q, kin)
         z, o_prev, c, inertia = k.axes, k.joint_origins, k.coms, k.inertias
         spatial = jax.vmap(_spatial_inertia)(params.mass, c, inertia)  # (7, 6, 6)
-        composite = jnp.cumsum(spatial[::-1], axis=0)[::-1]  # I^c_j = sum_{k >= j} I_k
+        composite = running_sum(spatial, reverse=True)  # I^c_j = sum_{k >= j} I_k
         s = jnp.concatenate([z, jnp.cross(o_prev, z)], axis=1)  # (7, 6)
         F = jnp.sum(composite * s[:, None, :], axis=-1)  # I^c_j s_j
         upper = mm(s, F.T)  # [i, j] = s_i . I^c_j s_j, valid for i <= j
@@ -201,12 +201,12 @@ def mass_times(
         k = kinematics_of(params, q, kin)
         z, c, inertia = k.axes, k.coms, k.inertias
         z_o = jnp.cross(k.joint_origins, z)  # linear part of s_j: o_{j-1} x z_{j-1}
-        alpha = jnp.cumsum(v[:, None] * z, axis=0)  # (7, 3) angular acceleration of link k
-        a_o = jnp.cumsum(v[:, None] * z_o, axis=0)  # (7, 3) of link k's point at the base origin
+        alpha = running_sum(v[:, None] * z)  # (7, 3) angular acceleration of link k
+        a_o = running_sum(v[:, None] * z_o)  # (7, 3) of link k's point at the base origin
         force = params.mass[:, None] * (a_o + jnp.cross(alpha, c))  # (7, 3) N
         moment = jnp.sum(inertia * alpha[:, None, :], axis=-1) + jnp.cross(c, force)  # about 0
-        force = jnp.cumsum(force[::-1], axis=0)[::-1]  # links k >= i
-        moment = jnp.cumsum(moment[::-1], axis=0)[::-1]
+        force = running_sum(force, reverse=True)  # links k >= i
+        moment = running_sum(moment, reverse=True)
         return jnp.sum(z * moment, axis=-1) + jnp.sum(z_o * force, axis=-1)
 
 
@@ -223,23 +223,62 @@ class MomentumPass(NamedTuple):
     p_dot: jax.Array
 
 
-def momentum_and_derivative(params: ArmParams, q: ArrayLike, qd: ArrayLike) -> MomentumPass:
-    """B(q) qd, Bdot(q, qd) qd and the kinematics pass at q in one forward-mode pass (`jax.jvp`
-    of kinematics + `mass_times` along qd): what the momentum observer and a computed-torque
-    controller read (with `mass_times` for B u), without the matrices of
-    `mass_matrix_and_derivative`.
+def momentum_and_derivative(
+    params: ArmParams, q: ArrayLike, qd: ArrayLike, kin: Kinematics | None = None
+) -> MomentumPass:
+    """B(q) qd, Bdot(q, qd) qd and the kinematics pass at q, from the links' spatial momenta in
+    one O(n) pass, without forming B and without differentiating anything: what the momentum
+    observer and a computed-torque controller read (with `mass_times` for B u).
 
-    q: (7,) rad; qd: (7,) rad/s. Returns `MomentumPass` (p (7,) N*m*s, p_dot (7,) N*m).
+    In the base-origin spatial notation of `mass_times` (joint axes `s_j`), link k moves with
+    `V_k = sum_{j <= k} s_j qd_j` and carries the momentum `h_k = I_k V_k`; with
+    `F_i = sum_{k >= i} h_k`, `(B qd)_i = s_i . F_i`. Its time derivative with qd held is
+    `(Bdot qd)_i = sdot_i . F_i + s_i . Fdot_i`, where the axes move with their links,
+    `sdot_i = V_i x s_i`, and `Fdot_i = sum_{k >= i} (I_k A_k + V_k x* h_k)` with
+    `A_k = sum_{j <= k} sdot_j qd_j` (`d/dt I_k = V_k x* I_k - I_k V_k x`, and `V x V = 0`).
+    Equal to the forward-mode derivative of B qd along qd (`jax.jvp`, this function before) to
+    rounding, and to `C qd + C^T qd` of `coriolis_matrix`. The step's kinematics pass is then
+    plain, and reverse mode transposes no forward-mode pass: on an H200, with `running_sum`'s
+    GPU form, the closed loop ran 1.07-1.13x and the tuning gradient 1.03-1.12x as fast as
+    before (`results/bench/gpu.md`, reports AM-AN).
+
+    q: (7,) rad; qd: (7,) rad/s; kin: the kinematics pass at q, if the caller has it. Returns
+    `MomentumPass` (p (7,) N*m*s, p_dot (7,) N*m).
     """
     q = check_shape("q", q, (7,))
     qd = check_shape("qd", qd, (7,))
-
-    def kin_and_p(x):
-        k = kinematics(params, x)
-        return k, mass_times(params, x, qd, kin=k)
-
-    (kin, p), (_, p_dot) = jax.jvp(kin_and_p, (q,), (qd,))
-    return MomentumPass(kin, p, p_dot)
+    with jax.named_scope("momentum"):
+        k = kinematics_of(params, q, kin)
+        z, c, inertia, m = k.axes, k.coms, k.inertias, params.mass[:, None]
+        z_o = jnp.cross(k.joint_origins, z)  # linear part of s_j (see `mass_times`)
+        w = running_sum(qd[:, None] * z)  # (7, 3) angular velocity of link k
+        v = running_sum(qd[:, None] * z_o)  # (7, 3) of link k's point at the base origin
+        lin = m * (v + jnp.cross(w, c))  # (7, 3) linear momentum of link k
+        ang = jnp.sum(inertia * w[:, None, :], axis=-1) + jnp.cross(c, lin)  # about the origin
+        ang_sub = running_sum(ang, reverse=True)  # F_i: links k >= i
+        lin_sub = running_sum(lin, reverse=True)
+        p = jnp.sum(z * ang_sub, axis=-1) + jnp.sum(z_o * lin_sub, axis=-1)
+        zd = jnp.cross(w, z)  # sdot_j = V_j x s_j
+        zd_o = jnp.cross(w, z_o) + jnp.cross(v, z)
+        alpha = running_sum(qd[:, None] * zd)  # A_k (qdd = 0)
+        a_o = running_sum(qd[:, None] * zd_o)
+        f_a = m * (a_o + jnp.cross(alpha, c))
+        force = f_a + jnp.cross(w, lin)  # I_k A_k + V_k x* h_k
+        moment = (
+            jnp.sum(inertia * alpha[:, None, :], axis=-1)
+            + jnp.cross(c, f_a)
+            + jnp.cross(w, ang)
+            + jnp.cross(v, lin)
+        )
+        force = running_sum(force, reverse=True)
+        moment = running_sum(moment, reverse=True)
+        p_dot = (
+            jnp.sum(zd * ang_sub, axis=-1)
+            + jnp.sum(zd_o * lin_sub, axis=-1)
+            + jnp.sum(z * moment, axis=-1)
+            + jnp.sum(z_o * force, axis=-1)
+        )
+        return MomentumPass(k, p, p_dot)
 
 
 def mass_matrix_dot_qd(params: ArmParams, q: ArrayLike, qd: ArrayLike) -> jax.Array:

@@ -24,6 +24,8 @@ derivative, 1.15x with `forward_dynamics`'s too, 1.18x with the factors kept.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,6 +46,41 @@ def mm(a: ArrayLike, b: ArrayLike) -> jax.Array:
     if a.ndim == 1:  # (k,) @ (k, m)
         return jnp.sum(a[:, None] * b, axis=0)
     return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
+
+
+def running_sum(x: ArrayLike, reverse: bool = False) -> jax.Array:
+    """The running sum of x (n, ...) over its leading axis (`jnp.cumsum(x, axis=0)`; with
+    `reverse`, `sum_{k >= i} x_k`); n is 7 here (the links).
+
+    XLA lowers a cumsum to a reduce-window, which on a GPU fuses poorly with its neighbours and
+    transposes into more of them, while on the CPU it is the fastest form. So the program is
+    chosen per platform (`jax.lax.platform_dependent`; the other form is not compiled): the
+    cumsum on the CPU, elsewhere a multiply-and-sum with a constant triangular matrix. On an
+    H200 (`results/bench/gpu.md`, reports AK-AL; each against the same call's baseline) the
+    tuning gradient with the written-out momentum pass ran 1.05x the baseline with the
+    triangular form, 1.01x with the cumsum and 0.85x with n - 1 additions of rows and a stack;
+    on a 2-core CPU the closed loop (64 and 1024 members) ran 0.5-0.8x as fast with the
+    triangular form as with the cumsum (runs alternated on a noisy host).
+    The forms equal each other to rounding (the sums run in another order)."""
+    x = jnp.asarray(x)
+    return jax.lax.platform_dependent(
+        x,
+        cpu=functools.partial(_running_sum_cumsum, reverse=reverse),
+        default=functools.partial(_running_sum_triangular, reverse=reverse),
+    )
+
+
+def _running_sum_cumsum(x: jax.Array, reverse: bool = False) -> jax.Array:
+    """`running_sum` by `jnp.cumsum` (the CPU's form)."""
+    return jnp.cumsum(x[::-1], axis=0)[::-1] if reverse else jnp.cumsum(x, axis=0)
+
+
+def _running_sum_triangular(x: jax.Array, reverse: bool = False) -> jax.Array:
+    """`running_sum` as multiply-and-sum with a constant triangular matrix (the GPU's form)."""
+    n = x.shape[0]
+    T = np.triu(np.ones((n, n))) if reverse else np.tril(np.ones((n, n)))
+    T = jnp.asarray(T.reshape((n, n) + (1,) * (x.ndim - 1)), x.dtype)
+    return jnp.sum(T * x[None], axis=1)
 
 
 def ldl_factor(A: ArrayLike) -> tuple[jax.Array, jax.Array]:

@@ -126,9 +126,10 @@ def _scan_rollout(state, step_fn, sc: Scenario, progress: bool, remat: bool | st
         raise ValueError(f"log_every ({sc.log_every}) must divide n_steps ({sc.n_steps})")
 
     if remat:
-        # keeps the linear systems' factors ("ldl"; see `rollout`)
+        # keeps the linear systems' factors ("ldl"; see `rollout`); inside a scan, the
+        # recomputation cannot be merged with the forward pass, so no barrier is needed
         step_fn = jax.checkpoint(
-            step_fn, policy=jax.checkpoint_policies.save_only_these_names("ldl")
+            step_fn, policy=jax.checkpoint_policies.save_only_these_names("ldl"), prevent_cse=False
         )
 
     n_samples = sc.n_steps // sc.log_every
@@ -147,7 +148,7 @@ def _scan_rollout(state, step_fn, sc: Scenario, progress: bool, remat: bool | st
         return s, row
 
     if remat == "sample":
-        advance = jax.checkpoint(advance)
+        advance = jax.checkpoint(advance, prevent_cse=False)
 
     def sample(s, i):
         s, row = advance(s)

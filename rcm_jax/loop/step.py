@@ -6,8 +6,8 @@ code) -> RCM control law on the reference chain (the thesis's loop, `control.fee
 joint controller on the nominal model, optionally cancelling the estimated external torque
 (`torque.compensation`) -> external force at the tool's RCM point -> physics
 (`n_substeps` semi-implicit Euler steps of `dt / n_substeps`, `rcm_jax.loop.physics`) -> momentum
-observer (`Bdot qd` by `jax.jvp`) -> `f_hat = pinv(J_c^T) r` in base, world (eq. 5.7) and sensor
-frame (eq. 4.9) -> reaction moves the trocar reference.
+observer (`Bdot qd` from the links' momenta) -> `f_hat = pinv(J_c^T) r` in base, world (eq. 5.7)
+and sensor frame (eq. 4.9) -> reaction moves the trocar reference.
 
 Holding the RCM under force. On the reference chain the law never sees the real arm: a force
 f deflects the arm from q_d by the servo's static compliance, `J_c B^-1 J_c^T f / K_P` at the
@@ -27,11 +27,11 @@ the reported estimate (f_hat, the wrench, the sensor-frame force: encoder noise 
 by differences); the compensation and the reaction always read the unfiltered one.
 
 Each configuration's kinematics is computed once per step (`rcm_jax.core.kinematics.kinematics`):
-the reference chain q_d (read by the RCM law), the measurement q_meas (one forward-mode pass gives
-its kinematics, B qd and Bdot qd, which the joint controller, the observer and the force estimate
-share; the controller's B u comes from `mass_times` on the same pass, so the step forms no mass
-matrix but the simulated arm's), and the simulated arm at the step's start (read by the external
-force, the first physics substep and the log row).
+the reference chain q_d (read by the RCM law), the measurement q_meas (one pass gives its
+kinematics, B qd and Bdot qd, `momentum_and_derivative`, which the joint controller, the observer
+and the force estimate share; the controller's B u comes from `mass_times` on the same pass, so
+the step forms no mass matrix but the simulated arm's), and the simulated arm at the step's start
+(read by the external force, the first physics substep and the log row).
 """
 
 from __future__ import annotations
