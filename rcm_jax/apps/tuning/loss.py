@@ -225,19 +225,21 @@ def make_loss(
     inputs = sim.inputs_for(backend_batch, params)
     nominal = inputs.nominal
 
-    def one(theta, sc):
-        sc = apply_gains(theta, sc)
+    def one(sc):
         models = sim.models_for(*inputs, sc)
         traj = sim.rollout(models, sc, remat=remat)
         return loss_terms(traj, sc, nominal)
 
     def loss(theta, batch):
+        # the gains are broadcast to every member before the rollouts, so that reverse mode
+        # sums their cotangents over the batch once, after the scan, not in each step (on an
+        # H200 the gradient ran 1.01-1.02x faster: `results/bench/gpu.md`, report AR)
+        scs = jax.vmap(apply_gains, in_axes=(None, 0))(theta, batch)
         if fast:
-            scs = jax.vmap(apply_gains, in_axes=(None, 0))(theta, batch)
             traj = sim.run_batch(inputs, scs, remat=remat, fast=True)
             terms = jax.vmap(loss_terms, in_axes=(0, 0, None))(traj, scs, nominal)
         else:
-            terms = jax.vmap(one, in_axes=(None, 0))(theta, batch)
+            terms = jax.vmap(one)(scs)
         terms = LossTerms(*(jnp.mean(x) for x in terms))
         return terms.total(weights), terms
 
