@@ -201,13 +201,29 @@ def mass_times(
         k = kinematics_of(params, q, kin)
         z, c, inertia = k.axes, k.coms, k.inertias
         z_o = jnp.cross(k.joint_origins, z)  # linear part of s_j: o_{j-1} x z_{j-1}
-        alpha = running_sum(v[:, None] * z)  # (7, 3) angular acceleration of link k
-        a_o = running_sum(v[:, None] * z_o)  # (7, 3) of link k's point at the base origin
-        force = params.mass[:, None] * (a_o + jnp.cross(alpha, c))  # (7, 3) N
-        moment = jnp.sum(inertia * alpha[:, None, :], axis=-1) + jnp.cross(c, force)  # about 0
-        force = running_sum(force, reverse=True)  # links k >= i
-        moment = running_sum(moment, reverse=True)
-        return jnp.sum(z * moment, axis=-1) + jnp.sum(z_o * force, axis=-1)
+        alpha, a_o = _chain_motion(v, z, z_o)  # link k's acceleration
+        force, moment = _times_inertia(params.mass[:, None], inertia, c, alpha, a_o)
+        # links k >= i
+        return _on_axes(z, z_o, running_sum(moment, reverse=True), running_sum(force, reverse=True))
+
+
+def _chain_motion(u: jax.Array, z: jax.Array, z_o: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`sum_{j <= k} s_j u_j` for each link k, with the base-origin joint axes s_j = (z_j, z_o_j)
+    (7, 3) each: (angular (7, 3), linear at the base origin (7, 3))."""
+    return running_sum(u[:, None] * z), running_sum(u[:, None] * z_o)
+
+
+def _times_inertia(m, inertia, c, w, v) -> tuple[jax.Array, jax.Array]:
+    """Each link's spatial inertia (mass m (7, 1), centre of mass c (7, 3), inertia (7, 3, 3)
+    about it, base axes) times its spatial motion (w angular, v linear at the base origin; (7, 3)
+    each): (force (7, 3), moment about the base origin (7, 3))."""
+    force = m * (v + jnp.cross(w, c))
+    return force, jnp.sum(inertia * w[:, None, :], axis=-1) + jnp.cross(c, force)
+
+
+def _on_axes(z: jax.Array, z_o: jax.Array, moment: jax.Array, force: jax.Array) -> jax.Array:
+    """`s_i . (moment_i, force_i)` (7,) for the base-origin joint axes s_i = (z_i, z_o_i)."""
+    return jnp.sum(z * moment, axis=-1) + jnp.sum(z_o * force, axis=-1)
 
 
 class MomentumPass(NamedTuple):
@@ -251,32 +267,19 @@ def momentum_and_derivative(
         k = kinematics_of(params, q, kin)
         z, c, inertia, m = k.axes, k.coms, k.inertias, params.mass[:, None]
         z_o = jnp.cross(k.joint_origins, z)  # linear part of s_j (see `mass_times`)
-        w = running_sum(qd[:, None] * z)  # (7, 3) angular velocity of link k
-        v = running_sum(qd[:, None] * z_o)  # (7, 3) of link k's point at the base origin
-        lin = m * (v + jnp.cross(w, c))  # (7, 3) linear momentum of link k
-        ang = jnp.sum(inertia * w[:, None, :], axis=-1) + jnp.cross(c, lin)  # about the origin
+        w, v = _chain_motion(qd, z, z_o)  # V_k
+        lin, ang = _times_inertia(m, inertia, c, w, v)  # h_k, angular part about the origin
         ang_sub = running_sum(ang, reverse=True)  # F_i: links k >= i
         lin_sub = running_sum(lin, reverse=True)
-        p = jnp.sum(z * ang_sub, axis=-1) + jnp.sum(z_o * lin_sub, axis=-1)
+        p = _on_axes(z, z_o, ang_sub, lin_sub)
         zd = jnp.cross(w, z)  # sdot_j = V_j x s_j
         zd_o = jnp.cross(w, z_o) + jnp.cross(v, z)
-        alpha = running_sum(qd[:, None] * zd)  # A_k (qdd = 0)
-        a_o = running_sum(qd[:, None] * zd_o)
-        f_a = m * (a_o + jnp.cross(alpha, c))
-        force = f_a + jnp.cross(w, lin)  # I_k A_k + V_k x* h_k
-        moment = (
-            jnp.sum(inertia * alpha[:, None, :], axis=-1)
-            + jnp.cross(c, f_a)
-            + jnp.cross(w, ang)
-            + jnp.cross(v, lin)
-        )
-        force = running_sum(force, reverse=True)
-        moment = running_sum(moment, reverse=True)
-        p_dot = (
-            jnp.sum(zd * ang_sub, axis=-1)
-            + jnp.sum(zd_o * lin_sub, axis=-1)
-            + jnp.sum(z * moment, axis=-1)
-            + jnp.sum(z_o * force, axis=-1)
+        alpha, a_o = _chain_motion(qd, zd, zd_o)  # A_k (qdd = 0)
+        f_a, m_a = _times_inertia(m, inertia, c, alpha, a_o)  # I_k A_k
+        force = f_a + jnp.cross(w, lin)  # + V_k x* h_k
+        moment = m_a + jnp.cross(w, ang) + jnp.cross(v, lin)
+        p_dot = _on_axes(zd, zd_o, ang_sub, lin_sub) + _on_axes(
+            z, z_o, running_sum(moment, reverse=True), running_sum(force, reverse=True)
         )
         return MomentumPass(k, p, p_dot)
 
