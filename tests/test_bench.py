@@ -251,6 +251,69 @@ def test_compile_part_runs_without_a_persistent_compilation_cache(monkeypatch):
     assert env["RCM_JAX_SOME_SETTING"] == "kept" and env["PATH"] == os.environ["PATH"]
 
 
+def test_compile_part_times_an_older_tree_with_its_own_modules_and_flags(tmp_path, monkeypatch):
+    """The baseline's fresh interpreter imports the older tree (0.1's flat layout, rev
+    a1fa933), not this checkout through its editable install, and runs without the XLA flags
+    this package adds (0.1 sets its own when imported); a flag of the user's stays. The timed
+    body here is empty: the machinery, not the 20 s rollout, is under test."""
+    from rcm_jax.apps.bench import compile_time
+    from rcm_jax.apps.bench.step_cost import baseline_source
+    from rcm_jax.apps.runtime import XLA_CPU_FLAGS
+
+    monkeypatch.setenv("XLA_FLAGS", " ".join([*XLA_CPU_FLAGS, "--xla_dump_to=/nowhere"]))
+    code = compile_time._BASELINE_IMPORTS + compile_time._SNIPPET.format(body="pass")
+    try:
+        with baseline_source("a1fa933") as (label, tree):
+            env = compile_time.baseline_env(tree)
+            assert compile_time._first_result(code, env, label, tree) >= 0
+    except ValueError as err:  # a clone without that history (a shallow one)
+        pytest.skip(str(err))
+    assert label == "rev a1fa933"
+    assert env["PYTHONPATH"].split(os.pathsep)[0] == str(tree)
+    assert env["XLA_FLAGS"] == "--xla_dump_to=/nowhere"
+    assert "JAX_COMPILATION_CACHE_DIR" not in env
+    # a tree other than the one whose modules were imported is refused
+    with pytest.raises(RuntimeError, match="imported rcm_jax from"):
+        compile_time._first_result(code, compile_time.fresh_env(), "x", tmp_path)
+    with pytest.raises(ValueError, match="--first-result-repeats"):
+        compile_time.time_to_first_result(repeats=0)
+
+
+def test_first_result_verdicts_judge_this_checkout_and_the_ratio_to_the_issue_code():
+    """The closed loop's absolute target (5 s) is judged on this checkout's row; beside the
+    revision the issue measured (10.2 s there), the ratio of the medians is judged against
+    10.2 / 5 = 2.04; beside any other baseline only the ratio is given."""
+    from rcm_jax.apps.bench.report import _first_result_lines
+
+    loop = "demo closed-loop rollout (model backend, 10 s)"
+    ours = dict(
+        code="this checkout", rollout=loop, first_result_s=6.5, runs=5, min_s=6.3, max_s=7.9
+    )
+    kin = dict(
+        code="this checkout",
+        rollout="demo kinematic",
+        first_result_s=4.5,
+        runs=5,
+        min_s=4.4,
+        max_s=4.8,
+    )
+
+    def base(code, s):
+        return dict(code=code, rollout=loop, first_result_s=s, runs=5, min_s=s, max_s=s)
+
+    lines = _first_result_lines([kin, ours, base("rev a1fa933", 17.8)])
+    assert "4.5 s (CPU target <= 30 s: met)" in lines[0]
+    assert (
+        "6.5 s (CPU target <= 5 s: MISSED); median of 5 fresh interpreters, 6.3-7.9 s" in lines[1]
+    )
+    assert "6.5 s against 17.8 s, 2.74 x" in lines[2] and "asks >= 2.04 x: met" in lines[2]
+    slow = _first_result_lines([ours, base("rev a1fa933", 12.0)])[1]
+    assert "1.85 x" in slow and "asks >= 2.04 x: MISSED" in slow
+    other = _first_result_lines([ours, base("source old", 13.0)])[1]
+    assert other.endswith("2.00 x")
+    assert len(_first_result_lines([base("rev a1fa933", 17.8)])) == 0  # nothing to compare
+
+
 def test_kernel_profile_maps_thunks_to_named_scopes():
     """The profile's shares come from a real trace: they sum to one over the rows, and the
     forward kinematics inside `rnea` shows up under its own named scope."""
@@ -453,3 +516,21 @@ def test_bench_names_an_unknown_remat_or_gradient_step(flag, value, capsys):
     assert code != 0
     err = capsys.readouterr().err
     assert flag in err and repr(value.split(",")[-1]) in err
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--first-result-repeats", "0"], "--first-result-repeats: expected at least 1, got 0"),
+        (["--baseline-src", "."], "expected a folder holding rcm_jax/"),
+    ],
+)
+def test_bench_refuses_a_bad_compile_baseline_before_measuring(flags, message, tmp_path, capsys):
+    """A bad round count or baseline folder is named before the first part runs, not after
+    the parts before "compile" have been measured."""
+    flags = [str(tmp_path) if f == "." else f for f in flags]
+    code = main(["bench", "--parts", "rollout,compile", "--sizes", "2", *flags])
+    assert code != 0
+    captured = capsys.readouterr()
+    assert message in captured.err
+    assert "rollout:" not in captured.out

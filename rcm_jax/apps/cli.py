@@ -479,12 +479,18 @@ def main(argv=None) -> int:
     p.add_argument(
         "--baseline-rev",
         default=None,
-        help="step-cost: also measure this git revision of the checkout (e.g. a tag)",
+        help="step-cost, compile: also measure this git revision of the checkout (e.g. a tag)",
     )
     p.add_argument(
         "--baseline-src",
         default=None,
-        help="step-cost: also measure the rcm_jax/ in this folder (an older source tree)",
+        help="step-cost, compile: also measure the rcm_jax/ in this folder (an older source tree)",
+    )
+    p.add_argument(
+        "--first-result-repeats",
+        type=int,
+        default=1,
+        help="compile: fresh interpreters per rollout (median; alternating with the baseline's)",
     )
     p.add_argument("--repeats", type=int, default=3, help="timed calls per figure (median)")
     p.add_argument("--out", default=None, help="write the report here (markdown)")

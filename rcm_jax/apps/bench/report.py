@@ -142,12 +142,7 @@ def targets(sections: dict) -> list[str]:
                 f"{jax.default_backend()} (target: 10 s x 1024 in 16 GB: "
                 f"{'met' if ok or g['steps'] < 10000 else 'MISSED'})"
             )
-    for c in sections.get("compile", []):
-        goal = 5.0 if "closed-loop" in c["rollout"] else 30.0
-        out.append(
-            f"- time to first result, {c['rollout']}: {c['first_result_s']:.3g} s "
-            f"(CPU target <= {goal:g} s: {'met' if c['first_result_s'] <= goal else 'MISSED'})"
-        )
+    out += _first_result_lines(sections.get("compile", []))
     out += _mjx_impl_lines(sections.get("mjx impl", []))
     out += _fast_path_targets(roll, best_ref, sections.get("step cost", []), gpu)
     steps = sections.get("step cost", [])
@@ -194,6 +189,51 @@ def _mjx_impl_lines(rows) -> list[str]:
             f"{jax_row['max_dq_vs_mujoco_c']:.2g}); gradient: {warp.get('grad')}; the mjx backend "
             f"{'could take it' if keep else 'keeps impl jax'}"
         )
+    return out
+
+
+# The closed loop's first-result target of the benchmark issue: 5 s where the code it started
+# from (this revision) took 10.2 s on the issue's host, i.e. >= 10.2 / 5 = 2.04x faster side by
+# side on another host.
+FIRST_RESULT_ISSUE = ("a1fa933", 10.2, 5.0)
+
+
+def _first_result_lines(rows: list[dict]) -> list[str]:
+    """The compile part's verdicts: this checkout's first results against their targets (5 s
+    for the closed loop, 30 s for the kinematic rollout), and a baseline's closed loop beside
+    this checkout's as the ratio of the medians (against the issue's 2.04x where the baseline is
+    the revision the issue measured)."""
+    ours = {r["rollout"]: r for r in rows if r.get("code", "this checkout") == "this checkout"}
+    out = []
+    for c in ours.values():
+        goal = 5.0 if "closed-loop" in c["rollout"] else 30.0
+        line = (
+            f"- time to first result, {c['rollout']}: {c['first_result_s']:.3g} s "
+            f"(CPU target <= {goal:g} s: {'met' if c['first_result_s'] <= goal else 'MISSED'})"
+        )
+        if c.get("runs", 1) > 1:
+            line += (
+                f"; median of {c['runs']} fresh interpreters, {c['min_s']:.3g}-{c['max_s']:.3g} s"
+            )
+        out.append(line)
+    for b in rows:
+        mine = ours.get(b["rollout"])
+        if b.get("code", "this checkout") == "this checkout" or mine is None:
+            continue
+        ratio = b["first_result_s"] / mine["first_result_s"]
+        line = (
+            f"- time to first result, {b['rollout']}, this checkout beside {b['code']} "
+            f"(medians of {b.get('runs', 1)} alternating fresh interpreters each): "
+            f"{mine['first_result_s']:.3g} s against {b['first_result_s']:.3g} s, {ratio:.2f} x"
+        )
+        rev, then, goal = FIRST_RESULT_ISSUE
+        if rev in b["code"]:
+            need = then / goal
+            line += (
+                f" (the target, {goal:g} s where {rev} took {then:g} s on the issue's host, "
+                f"asks >= {need:.2f} x: {'met' if ratio >= need else 'MISSED'})"
+            )
+        out.append(line)
     return out
 
 

@@ -15,6 +15,7 @@ from one run on one host, with the same XLA flags.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -124,6 +125,25 @@ def _source_tree(rev: str, dest: Path) -> Path:
     return dest
 
 
+@contextlib.contextmanager
+def baseline_source(baseline_rev: str | None = None, baseline_src: str | None = None):
+    """(label, folder holding `rcm_jax/` and `mjcf/`) of the older tree that `--baseline-rev`
+    (extracted into a temporary folder while the context lasts) or `--baseline-src` names, or
+    None for neither."""
+    if baseline_rev and baseline_src:
+        raise ValueError("--baseline-rev and --baseline-src: give one of them")
+    if baseline_src:
+        src = Path(baseline_src)
+        if not (src / "rcm_jax" / "__init__.py").is_file():
+            raise ValueError(f"--baseline-src {baseline_src}: expected a folder holding rcm_jax/")
+        yield f"source {src.name}", src.resolve()
+    elif baseline_rev:
+        with tempfile.TemporaryDirectory() as tmp:
+            yield f"rev {baseline_rev}", _source_tree(baseline_rev, Path(tmp))
+    else:
+        yield None
+
+
 def _measure(
     n: int,
     backends: list[str],
@@ -171,17 +191,10 @@ def step_cost(
     code). With `fast`, for the `model` backend this checkout adds the fast path's step
     (`rcm_jax.loop.fast_step`, vmapped with the batch axis last)."""
     runs = []
-    if baseline_rev and baseline_src:
-        raise ValueError("--baseline-rev and --baseline-src: give one of them")
-    if baseline_src:
-        src = Path(baseline_src)
-        if not (src / "rcm_jax" / "__init__.py").is_file():
-            raise ValueError(f"--baseline-src {baseline_src}: expected a folder holding rcm_jax/")
-        runs.append((f"source {src.name}", _measure(n, backends, str(src.resolve()), src)))
-    if baseline_rev:
-        with tempfile.TemporaryDirectory() as tmp:
-            tree = _source_tree(baseline_rev, Path(tmp))
-            runs.append((f"rev {baseline_rev}", _measure(n, backends, str(tree), tree)))
+    with baseline_source(baseline_rev, baseline_src) as base:
+        if base is not None:
+            label, tree = base
+            runs.append((label, _measure(n, backends, str(tree), tree)))
     runs.append(("this checkout", _measure(n, backends, None, fast=fast)))
     rows = []
     for code, result in runs:

@@ -10,7 +10,8 @@ reported as such), with its batch size, dtype and device. Parts:
             Pinocchio and MuJoCo C on all cores of this host (`rcm_jax.apps.bench.reference`)
   reference the same closed loop with MuJoCo C physics and NumPy control/observer, one process
             per core, checked against rcm_jax's trajectory before it is timed
-  compile   time to the first result of the demo rollout
+  compile   time to the first result of the demo rollouts in fresh interpreters (with
+            `--baseline-rev`, also the older revision's closed loop, in alternating rounds)
   profile   where the time of the rnea and CRBA kernels goes: JAX's profiler trace, each XLA
             thunk mapped to its HLO op and named scope (the "why" of the kernel rows)
   rollout-profile
@@ -42,7 +43,7 @@ from rcm_jax.apps.bench.reference.kernels import kernel_references
 from rcm_jax.apps.bench.reference.run import reference_throughput
 from rcm_jax.apps.bench.report import device_line, format_table, targets
 from rcm_jax.apps.bench.rollouts import REMATS, gradient_throughput, rollout_throughput
-from rcm_jax.apps.bench.step_cost import step_cost
+from rcm_jax.apps.bench.step_cost import baseline_source, step_cost
 from rcm_jax.loop.fast_step import FAST_MIN_BATCH
 
 PARTS = (
@@ -95,6 +96,13 @@ def run_bench(args, log=print, partial=None) -> list[str]:
     for b in backends:
         if b not in ("model", "mjx"):
             raise ValueError(f"--backends: unknown {b!r}; expected model, mjx")
+    baseline = {k: getattr(args, k, None) for k in ("baseline_rev", "baseline_src")}
+    if "step-cost" in parts or "compile" in parts:
+        with baseline_source(**baseline):  # a bad revision or folder, before any measurement
+            pass
+    first_result_repeats = getattr(args, "first_result_repeats", 1)
+    if first_result_repeats < 1:
+        raise ValueError(f"--first-result-repeats: expected at least 1, got {first_result_repeats}")
     lines = [
         f"Device: {device_line()}; float32 unless marked.",
         "",
@@ -186,7 +194,6 @@ def run_bench(args, log=print, partial=None) -> list[str]:
                 add("grad profile", row)
     if "step-cost" in parts:
         n = max(_ints(args.sizes, "--sizes"))
-        baseline = {k: getattr(args, k, None) for k in ("baseline_rev", "baseline_src")}
         for row in step_cost(backends, n, **baseline, fast=True):
             add("step cost", row)
     if "mjx-impl" in parts:
@@ -194,6 +201,7 @@ def run_bench(args, log=print, partial=None) -> list[str]:
             for row in mjx_impl_rows(n, args.impl_steps, args.repeats):
                 add("mjx impl", row)
     if "compile" in parts:
-        for row in time_to_first_result():
-            add("compile", row)
+        with baseline_source(**baseline) as base:
+            for row in time_to_first_result(first_result_repeats, base):
+                add("compile", row)
     return report()
