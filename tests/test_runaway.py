@@ -78,6 +78,7 @@ def _trajectory(sc, **fields):
         tau_cmd=jnp.zeros((S, 7)),
         e_rcm=jnp.full(S, 1e-4),
         e_task=jnp.zeros(S),
+        k_hat=jnp.zeros(S),
         diverged=jnp.zeros(S, bool),
     )
     base.update(fields)

@@ -606,6 +606,7 @@ def _null_estimator_trajectory(n=100):
         tau_cmd=z((n, 7)),
         e_rcm=z(n),
         e_task=z(n),
+        k_hat=np.zeros(n),
         diverged=np.zeros(n, bool),
     )
     return sim.Trajectory(**{k: jnp.asarray(v) for k, v in fields.items()})

@@ -276,7 +276,8 @@ def _cmd_force_study(args) -> int:
 
     check_output_dir(args.out, "--out")
     tuned = None if args.tuned in ("", "none") else Path(args.tuned)
-    report = run_study(Path(args.out), tuned)
+    rec = None if args.recommended in ("", "none") else Path(args.recommended)
+    report = run_study(Path(args.out), tuned, recommended_path=rec)
     print(f"force-study: wrote {report} and its CSV and figures")
     return 0
 
@@ -451,6 +452,12 @@ def _parser() -> _Parser:
         "--tuned",
         default="results/rcm_under_force/tuning/tuned_gains.toml",
         help="the tuned row's gains (`rcm-jax tune sweeps/tune_force.toml`); none: no such row",
+    )
+    p.add_argument(
+        "--recommended",
+        default="sweeps/scenarios/rcm_under_force.toml",
+        help="the recommended loop's scenario file (its control, torque, observer and reaction "
+        "tables); none: no such row",
     )
 
     p = command(

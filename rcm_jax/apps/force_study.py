@@ -35,6 +35,9 @@ SETTLE = 2.0  # s: the periodic and contact windows start here
 FORCE_N = 5.0  # N, the constant force
 NOISE = 1e-5  # rad, encoder noise of the estimation runs
 DEFAULT_TUNED = Path("results/rcm_under_force/tuning/tuned_gains.toml")
+DEFAULT_RECOMMENDED = Path("sweeps/scenarios/rcm_under_force.toml")
+# the tables of the recommended file that make the loop (its other tables are its example run)
+LOOP_SECTIONS = ("control", "torque", "observer", "reaction")
 
 _ARM = {"control": {"feedback": "measured"}}  # the RCM law reads the measured joints
 _RESIDUAL, _FORCE = ({"torque": {"compensation": c}} for c in ("residual", "force"))
@@ -62,11 +65,12 @@ ROWS = (
     *(("fast", s) for s in STRUCTURES),
     ("tuned", "arm + residual"),
     ("tuned", "arm + residual, filtered"),
+    ("recommended", "loop"),
 )
 SCAN = {"K_rcm": (0.5, 5.0, 20.0, 100.0), "K_0": (10.0, 50.0), "K_react": (0.05, 0.1, 0.2)}
 # reaction off inside a row's program (its mode is static): no admittance gain, and a threshold
-# no estimate reaches
-NO_REACTION = {"reaction": {"K_react": 0.0, "threshold": 1e9}}
+# no estimate reaches, and the scheduled reaction's probe still
+NO_REACTION = {"reaction": {"K_react": 0.0, "threshold": 1e9, "dither_amp": 0.0}}
 COMP_SCAN = {"K_comp": (0.5, 1.0), "mass_scale": (0.8, 1.2)}  # with mismatch, fast gains
 FIGURE_STRUCTURES = ("thesis loop", "RCM on the arm", "residual comp.", "arm + residual")
 
@@ -297,9 +301,16 @@ def _met(value: float, bound: float, sense: str) -> bool:
     return value <= bound if sense == "<=" else value >= bound
 
 
-def row_doc(gains: str, structure: str, tuned: dict | None) -> dict:
+def row_doc(
+    gains: str, structure: str, tuned: dict | None, recommended: dict | None = None
+) -> dict:
     """One row's scenario document: `base_doc`, the gain set `gains` (a name of GAINS, or
-    "tuned": the `tuned` fragment), the loop structure `structure` (a name of STRUCTURES)."""
+    "tuned": the `tuned` fragment), the loop structure `structure` (a name of STRUCTURES); or,
+    for gains "recommended", the LOOP_SECTIONS of the `recommended` document (the file
+    `sweeps/scenarios/rcm_under_force.toml`), structure and gains both."""
+    if gains == "recommended":
+        loop = {k: v for k, v in (recommended or {}).items() if k in LOOP_SECTIONS}
+        return _merge(base_doc(), loop)
     g = tuned if gains == "tuned" else GAINS[gains]
     return _merge(base_doc(), g or {}, STRUCTURES[structure])
 
@@ -430,10 +441,14 @@ def envelope_points(label: str, doc: dict) -> list[dict]:
                         contact_rms_off_N=_contact_rms(off), contact_rms_on_N=_contact_rms(on)
                     )
                     point["incision_error_max_mm"] = float(np.max(distance) * 1e3)
-                    point["lost"] = unstable(off) or unstable(on)
-                    point["reasons"] = ",".join(
-                        safety.reason_names(int(off["lost_reasons"]) | int(on["lost_reasons"]))
-                    )
+                    # the row's loop is the run with reaction; without it, stiff tissue and a
+                    # large motion exceed the force bound by design (the reference run)
+                    point["lost"] = unstable(on)
+                    point["reasons"] = ",".join(safety.reason_names(int(on["lost_reasons"])))
+                    off_names = safety.reason_names(int(off["lost_reasons"]))
+                    if unstable(off) and not off_names:
+                        off_names = ["unstable"]
+                    point["off_reasons"] = ",".join(off_names)
                     out.append(point)
     return out
 
@@ -526,10 +541,27 @@ def _figures(out: Path, traces: dict) -> None:
     save_figure(fig, out / "fig_contact.png")
 
 
+def load_recommended(path: Path | None) -> dict | None:
+    """The recommended loop's document from `path` (checked as a scenario file, so that a bad
+    key fails before any run), or None where `path` is None."""
+    from rcm_jax.loop.inputs import read_toml
+    from rcm_jax.loop.scenario import validate
+
+    if path is None:
+        return None
+    doc, _ = read_toml(path, f"recommended loop {path}")
+    validate(doc, str(path))
+    return doc
+
+
 def run_study(
-    out: Path, tuned_path: Path | None = DEFAULT_TUNED, log: Callable[[str], None] = print
+    out: Path,
+    tuned_path: Path | None = DEFAULT_TUNED,
+    log: Callable[[str], None] = print,
+    recommended_path: Path | None = DEFAULT_RECOMMENDED,
 ) -> Path:
-    """Run every row, write the CSV, the markdown report and the figures; returns the report."""
+    """Run every row, write the CSV, the markdown report and the figures; returns the report.
+    recommended_path: the recommended loop's scenario file (None: its row is left out)."""
     from rcm_jax.apps.files import atomic_write, write_csv
     from rcm_jax.loop.inputs import read_toml
 
@@ -538,9 +570,13 @@ def run_study(
     tuned = None
     if tuned_path is not None and Path(tuned_path).is_file():
         tuned, _ = read_toml(tuned_path, f"tuned gains {tuned_path}")
+    recommended = load_recommended(recommended_path)
     rows, traces, skipped, grid, envelopes = [], {}, False, [], {}
     t0 = time.perf_counter()
     for gains, structure in ROWS:
+        if gains == "recommended" and recommended is None:
+            log("force-study: no recommended loop given (--recommended none); its row is left out")
+            continue
         if gains == "tuned" and tuned is None:
             if not skipped:
                 where = "given (--tuned none)" if tuned_path is None else f"at {tuned_path}"
@@ -549,11 +585,11 @@ def run_study(
                 log(f"force-study: no tuned gains {where}; {what} left out")
             skipped = True
             continue
-        doc = row_doc(gains, structure, tuned)
+        doc = row_doc(gains, structure, tuned, recommended)
         runs = _run(family(doc))
         noisy = _run(noisy_family(doc))
         m = row_metrics(runs, noisy)
-        label = f"{gains} gains, {structure}"
+        label = "recommended loop" if gains == "recommended" else f"{gains} gains, {structure}"
         rows.append({"row": label, **m})
         points = envelope_points(label, doc)
         grid += points
@@ -577,7 +613,219 @@ def run_study(
     _figures(out, traces)
     text = _report(rows, scan, check, tuned_path if tuned is not None else None, wall, comp)
     text += _envelope_report(rows, envelopes)
+    if recommended is not None:
+        rec = row_doc("recommended", "loop", None, recommended)
+        text += _heldout_report(heldout_points(rec))
+        text += _stability_report(recommended_stability(rec), rec["reaction"]["bandwidth"])
     return atomic_write(out / "study.md", text)
+
+
+# beside the grid: values no row was chosen at (the recommended loop only)
+HELDOUT_STIFFNESS = (80.0, 900.0, 3000.0)  # N/m
+HELDOUT_DAMPING = (0.0, 20.0)  # N s/m, the ends of the envelope's range
+HELDOUT_MOTION = {  # 15 mm diagonal at 0.3 Hz + 1.5 mm vertical at 1 Hz
+    "motion_amp": [0.0106, 0.0106, 0.0],
+    "motion_hz": 0.3,
+    "motion2_amp": [0.0, 0.0, 0.0015],
+    "motion2_hz": 1.0,
+}
+HELDOUT_MASS = {"uniform x1": None, "per link 0.8-1.2": [0.8, 1.2, 0.9, 1.1, 1.0, 0.85, 1.15]}
+
+
+def heldout_points(doc: dict) -> list[dict]:
+    """The recommended loop beside the grid: HELDOUT_STIFFNESS x HELDOUT_DAMPING x
+    HELDOUT_MASS x noise off/on on HELDOUT_MOTION (contact RMS off and on, the RCM point's
+    largest distance from the incision, lost), and the force runs per mass (the constant
+    force's estimate error: a mismatch that is no common scale is not fitted)."""
+    fam = family(doc)
+    out = []
+    for noise in ENVELOPE_NOISE:
+        sensing = {"sensing": {"noise_std": NOISE, "velocity": "difference"}} if noise else {}
+        docs = {}
+        for mass_name, scales in HELDOUT_MASS.items():
+            mis = (
+                {}
+                if scales is None
+                else {"mismatch": {"mass_scale": scales, "inertia_scale": scales}}
+            )
+            if not noise:
+                for n in FORCE_RUNS:
+                    docs[f"{n} | {mass_name}"] = _merge(fam[n], mis)
+            for k, d in itertools.product(HELDOUT_STIFFNESS, HELDOUT_DAMPING):
+                over = {"contact": {"stiffness": k, "damping": d} | HELDOUT_MOTION}
+                for mode in ("off", "on"):
+                    docs[f"{mode} | {k:g} | {d:g} | {mass_name}"] = _merge(
+                        fam[f"contact {mode}"], over, mis, sensing
+                    )
+        runs = _run(docs)
+        for mass_name in HELDOUT_MASS:
+            if not noise:
+                force = {n: runs[f"{n} | {mass_name}"] for n in FORCE_RUNS}
+                m = constant_metrics(force)
+                out.append(
+                    dict(
+                        kind="force",
+                        mass=mass_name,
+                        noise=False,
+                        lost=any(unstable(t) for t in force.values()),
+                        **m,
+                    )
+                )
+            for k, d in itertools.product(HELDOUT_STIFFNESS, HELDOUT_DAMPING):
+                off, on = (runs[f"{x} | {k:g} | {d:g} | {mass_name}"] for x in ("off", "on"))
+                w = on["t"] >= SETTLE
+                dist = np.linalg.norm(on["p_rcm"][w] - on["trocar_true"][w], axis=1)
+                out.append(
+                    dict(
+                        kind="contact",
+                        stiffness=k,
+                        damping=d,
+                        mass=mass_name,
+                        noise=noise,
+                        off=_contact_rms(off),
+                        on=_contact_rms(on),
+                        incision=float(np.max(dist) * 1e3),
+                        lost=unstable(on),
+                        k_hat=float(np.median(on["k_hat"][w])),
+                    )
+                )
+    return out
+
+
+STABILITY_DAMPING = (0.0, 5.0, 20.0)  # N s/m: the envelope's range
+
+
+def recommended_stability(doc: dict) -> dict:
+    """The recommended loop linearised (`rcm_jax.stability`, float64) at every ENVELOPE_STIFFNESS
+    x STABILITY_DAMPING, at its own `bandwidth` and at twice it (the integral kept at the same
+    fraction): {(stiffness, damping, factor): (spectral radius, dominant frequency Hz)}."""
+    import jax
+
+    from rcm_jax.loop.stability import stability
+
+    g = float(doc["reaction"]["bandwidth"])
+    ratio = float(doc["reaction"].get("integral", 0.0)) / g
+    keys = list(itertools.product(ENVELOPE_STIFFNESS, STABILITY_DAMPING, (1.0, 2.0)))
+    with jax.enable_x64(True):
+        scs = []
+        for k, d, factor in keys:
+            over = {"contact": {"stiffness": k, "damping": d}}
+            over["reaction"] = {"bandwidth": g * factor, "integral": g * factor * ratio}
+            scs.append(make_scenario(_merge(doc, over), dtype=np.float64, source="stability"))
+        lin = stability(sim.stack(scs))
+    rho, hz = np.asarray(lin.spectral_radius), np.asarray(lin.frequency_hz)
+    return {key: (float(rho[i]), float(hz[i])) for i, key in enumerate(keys)}
+
+
+def _stability_report(table: dict, bandwidth: float) -> str:
+    """The recommended loop's linearisation over stiffness x damping (`recommended_stability`)."""
+    lines = [
+        "",
+        "Linearised (`rcm_jax.stability`, float64; the impedance estimate frozen at the value "
+        "its lock-in converges to, the probe off): the spectral radius of one control period "
+        f"(< 1: stable) and the dominant mode's frequency, at the file's bandwidth "
+        f"{bandwidth:g} 1/s and at twice it.",
+        "",
+        "| stiffness (N/m) | "
+        + " | ".join(f"d = {d:g}, x{f:g}" for d in STABILITY_DAMPING for f in (1.0, 2.0))
+        + " |",
+        "|---|" + "---|" * (2 * len(STABILITY_DAMPING)),
+    ]
+    for k in ENVELOPE_STIFFNESS:
+        cells = []
+        for d in STABILITY_DAMPING:
+            for f in (1.0, 2.0):
+                rho, hz = table[(k, d, f)]
+                cells.append(f"{rho:.5f} ({hz:.3g} Hz){'' if rho < 1 else ' UNSTABLE'}")
+        lines.append(f"| {k:g} | " + " | ".join(cells) + " |")
+    worst = max(v[0] for (k, d, f), v in table.items() if f == 1.0)
+    doubled = sum(v[0] >= 1 for (k, d, f), v in table.items() if f == 2.0)
+    lines += [
+        "",
+        f"At the file's bandwidth the largest spectral radius is {worst:.5f}; at twice it "
+        f"{doubled} of {len(ENVELOPE_STIFFNESS) * len(STABILITY_DAMPING)} points are unstable"
+        + (
+            ": the bandwidth keeps a gain margin below 2 against the impedance estimate's "
+            "error (its closed-loop value: `k_hat` in the table above, against |Z| = "
+            "|k + i 2 pi 4 Hz d|)."
+            if doubled
+            else "."
+        ),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _heldout_report(points: list[dict]) -> str:
+    """The recommended loop's design and its values beside the grid (`heldout_points`)."""
+    contact = [p for p in points if p["kind"] == "contact"]
+    force = [p for p in points if p["kind"] == "force"]
+    lines = [
+        "",
+        "## The recommended loop: a scheduled admittance",
+        "",
+        '`sweeps/scenarios/rcm_under_force.toml` (row "recommended loop" above). Why it is '
+        "built so, from the loop's linearisation (`rcm_jax.stability`, `stability_map.md`): a "
+        "fixed admittance gain K_react is stable only below a fixed product K_react k of gain and "
+        "tissue stiffness (and K_react d for the tissue's damping, whose force the admittance "
+        "feeds back at once), so a gain fast enough at 50 N/m runs away at 5000 N/m, and one "
+        "safe at 5000 N/m is too slow at 50 N/m (Bode's gain-phase relation: a hundredfold "
+        "range of loop gain cannot fit in the phase that the inner loop leaves). The reaction "
+        "therefore schedules its gain on the tissue (gain scheduling: Rugh and Shamma, "
+        '"Research on gain scheduling", Automatica 36(10), 2000): `K_a = min(K_react, '
+        "bandwidth / |Z|)` with |Z| = |k + i w d| the tissue's impedance at a probe's frequency, "
+        "which keeps the outer loop's crossover near `bandwidth` for every tissue. |Z| is "
+        "measured online (contact stiffness and damping estimation from force and position, "
+        'as surveyed by Erickson, Weber and Sharf, "Contact stiffness and damping estimation '
+        'for robotic systems", IJRR 22(1), 2003): a 0.1 mm circular probe at 4 Hz on the '
+        "trocar reference, above breathing and heartbeat, read by a lock-in (the force "
+        "estimate's and the RCM point's components at 4 Hz, four low-pass stages); the estimate "
+        "starts at `stiffness_max` (the stiffest tissue, the safe side) and noise or leakage "
+        "raise the force's magnitude, also the safe side. Integral action (`integral`, a type-2 "
+        "outer loop) follows the moving incision with an error that falls as (w / bandwidth)^2. "
+        "A common scale error of the arm's model (every link's mass and inertia) would read as a "
+        "force of about 10 N at 20 % and drag the admittance 200 mm at 50 N/m; the force "
+        "estimate fits it beside the force (`observer.fit_scale`: the dynamics are linear in "
+        "the inertial parameters, Atkeson, An and Hollerbach, IJRR 5(3), 1986; the scale is read "
+        "from the residual that no force at the RCM point explains, with the model's bias "
+        "torques as an instrumental variable, Soderstrom and Stoica 1983, since the residual "
+        "and the model torque share the encoder noise). The thesis's threshold step and the "
+        "fixed admittance stay as options (`reaction.mode`).",
+        "",
+        "Beside the grid, values no setting was chosen at (the recommended loop only): tissue "
+        f"stiffness {', '.join(f'{k:g}' for k in HELDOUT_STIFFNESS)} N/m x damping "
+        f"{', '.join(f'{d:g}' for d in HELDOUT_DAMPING)} N s/m (the envelope's ends) x the arm's "
+        f"mass and inertia ({'; '.join(HELDOUT_MASS)}: "
+        f"{HELDOUT_MASS['per link 0.8-1.2']}) x noise off/on, the incision moving 15 mm "
+        "diagonally in xy at 0.3 Hz plus 1.5 mm vertically at 1 Hz (the reaction moves x and y "
+        "only: the vertical motion stays in the distance). k_hat: the impedance estimate's "
+        "median over the window.",
+        "",
+        "| stiffness (N/m) | damping (N s/m) | mass | noise | contact off (N) | on (N) | target | "
+        "RCM-incision max (mm) | k_hat (N/m) | lost |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for p in contact:
+        ok = "met" if contact_ok(p["off"], p["on"]) else "MISSED"
+        lines.append(
+            f"| {p['stiffness']:g} | {p['damping']:g} | {p['mass']} | "
+            f"{'on' if p['noise'] else 'off'} | {p['off']:.3g} | {p['on']:.3g} | {ok} | "
+            f"{p['incision']:.3g} | {p['k_hat']:.4g} | {p['lost']} |"
+        )
+    lines += ["", "Force runs beside the grid (no noise):", ""]
+    for p in force:
+        lines.append(
+            f"- {p['mass']}: RCM 1 s after 5 N {p['rcm_after_1s_worst_mm']:.3g} mm (worst "
+            f"direction), breathing max {p['breathing_rcm_max_mm']:.3g} mm, constant-force "
+            f"estimate {p['estimate_error_pct']:.3g} % off, lost {p['lost']}"
+        )
+    lost = sum(p["lost"] for p in points)
+    missed = sum(not contact_ok(p["off"], p["on"]) for p in contact)
+    lines += [
+        "",
+        f"Lost: {lost} of {len(points)}; contact target missed at {missed} of {len(contact)}; "
+        f"RCM-incision max {max(p['incision'] for p in contact):.3g} mm.",
+    ]
+    return "\n".join(lines) + "\n"
 
 
 GRID_COLUMNS = (
@@ -595,6 +843,7 @@ GRID_COLUMNS = (
     "estimate_error_pct",
     "lost",
     "reasons",
+    "off_reasons",
 )
 
 
@@ -636,8 +885,10 @@ def _envelope_report(rows: list[dict], envelopes: dict) -> str:
         f"{len(ENVELOPE_MASS) * len(ENVELOPE_NOISE)} force points (constant 5 N along x, y, z; "
         "breathing) per row, 8 s each, in `envelope.csv`. Worst: the largest value over the "
         "grid (contact: the largest ratio of the RMS with reaction to that without). Lost: "
-        "`rcm_jax.loop.safety`'s flags at the default `[safety]` bounds, or the study's "
-        "unstable test.",
+        "the run with reaction (or a force run) flagged by `rcm_jax.loop.safety` at the "
+        "default `[safety]` bounds, or the study's unstable test; the run without reaction is "
+        "the contact's reference, and its flags (stiff tissue and a large motion exceed the "
+        "20 N bound without reaction) are the column `off_reasons` of `envelope.csv`.",
         "",
         "| row | contact on/off: point (%) | worst (%) | where | contact points missed | "
         "RCM-incision max: point (mm) | worst (mm) | where | RCM 1 s after 5 N: point (mm) | "

@@ -105,12 +105,9 @@ def force_from_residual(J_c: ArrayLike, r: ArrayLike) -> jax.Array:
     return spd_solve(A + mu2 * jnp.eye(m, dtype=A.dtype), mm(J_c, r))
 
 
-def force_at_rcm(kin: Pass, lam: ArrayLike, r: ArrayLike, wrench: bool = False) -> jax.Array:
-    """The estimate at the RCM point from a residual, base frame (eq. 4.7): f_hat (3,) N, the
-    point force `pinv(J_c^T) r` with J_c = J6 + lam (J7 - J6) (eq. 3.6's linear part), or with
-    `wrench` the 6-D [f (3,) N; moment about the RCM point (3,) N*m] through the geometric
-    Jacobian of that point. kin: the kinematics pass at the measured q (either implementation);
-    lam: () fraction; r: (7,) N*m."""
+def _jacobian_rows(kin: Pass, lam: ArrayLike, wrench: bool):
+    """(solve, torque, stack) of J_c at the RCM point for either implementation: solve(r) the
+    damped `pinv(J_c^T) r`, torque(f) the joint torque `J_c^T f`, stack(f) as one array."""
     if isinstance(kin, sk.Chain):
         J6, J7 = sk.tool_jacobians(kin)
         rows = sk.rows_of(
@@ -118,12 +115,60 @@ def force_at_rcm(kin: Pass, lam: ArrayLike, r: ArrayLike, wrench: bool = False) 
         )
         if wrench:  # angular rows: the axes up to link 7
             rows = rows + sk.rows_of(sk.angular_jacobian(kin, 7))
-        return jnp.stack(_force_from_rows(rows, r))
+        return (
+            lambda x: _force_from_rows(rows, x),
+            lambda f: tuple(sum(row[j] * f[k] for k, row in enumerate(rows)) for j in range(7)),
+            jnp.stack,
+        )
     jac = tool_jacobians(kin)
     J_c = jac.J6 + lam * (jac.J7 - jac.J6)
     if wrench:
         J_c = jnp.concatenate([J_c, kin.axes.T])
-    return force_from_residual(J_c, r)
+    return (lambda x: force_from_residual(J_c, x), lambda f: mm(J_c.T, f), lambda f: f)
+
+
+def force_at_rcm(kin: Pass, lam: ArrayLike, r: ArrayLike, wrench: bool = False) -> jax.Array:
+    """The estimate at the RCM point from a residual, base frame (eq. 4.7): f_hat (3,) N, the
+    point force `pinv(J_c^T) r` with J_c = J6 + lam (J7 - J6) (eq. 3.6's linear part), or with
+    `wrench` the 6-D [f (3,) N; moment about the RCM point (3,) N*m] through the geometric
+    Jacobian of that point. kin: the kinematics pass at the measured q (either implementation);
+    lam: () fraction; r: (7,) N*m (with a common scale error fitted: `r - beta D`,
+    `scale_moments`)."""
+    solve, _, stack = _jacobian_rows(kin, lam, wrench)
+    return stack(solve(r))
+
+
+def scale_moments(kin: Pass, lam: ArrayLike, r, D, z) -> tuple[jax.Array, jax.Array]:
+    """(num, den), two () (N*m)^2: the moments whose ratio is the common scale error `beta` of
+    the model in the residual r (7,) N*m.
+
+    The arm's dynamics are linear in its inertial parameters, so an arm whose links are all
+    `s` times the model's (mass, first moment, inertia) leaves `beta D`, `beta = 1 - s`, in r
+    beside the external torque, D (7,) N*m the model's own torque `B qdd + C qd + g` low-passed
+    as r is (`model_torque_update`). A force at the RCM point explains only what lies in the
+    range of J_c^T; beta is read from the rest, `r_perp = r - J_c^T pinv(J_c^T) r` against
+    `D_perp`, weighed by an instrument z (7,) N*m (the bias torques `C qd + g` at the
+    measurement): `beta = z.r_perp / z.D_perp`. r and D share the encoder noise (both read the
+    measured momentum); z does not, so low-passed moments give an unbiased beta, where a
+    least-squares fit per sample is pulled towards 1 by the shared noise. The force is then
+    `force_at_rcm(r - beta D)`. What it cannot remove: a mismatch that is not a common scale
+    (one link's mass, a centre of mass moved), and a true force whose joint torque lies along
+    D_perp's instrument."""
+    solve, torque, _ = _jacobian_rows(kin, lam, False)
+    tr, tD = torque(solve(r)), torque(solve(D))
+    num = sum(z[j] * (r[j] - tr[j]) for j in range(7))
+    den = sum(z[j] * (D[j] - tD[j]) for j in range(7))
+    return num, den
+
+
+def model_torque_update(
+    params: ArmParams, K0: ArrayLike, state: ObserverState, momentum: MomentumPass, dt
+) -> ObserverState:
+    """One sample of the observer run with no commanded torque: its residual follows the
+    model's own torque `D = B qdd + C qd + g` along the measured motion through the same
+    K0 / (s + K0) as the residual of `observer_update` follows the external torque (the two
+    share the momentum pass `momentum`). `scale_moments` reads it."""
+    return observer_update(params, K0, state, None, None, jnp.zeros_like(state.r), dt, momentum)
 
 
 def force_in_sensor_frame(

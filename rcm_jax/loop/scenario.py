@@ -111,6 +111,12 @@ class Scenario:
     reaction_threshold: jax.Array
     reaction_step: jax.Array
     reaction_period: jax.Array
+    reaction_bandwidth: jax.Array
+    reaction_integral: jax.Array
+    dither_amp: jax.Array
+    dither_hz: jax.Array
+    lockin_hz: jax.Array
+    stiffness_max: jax.Array
     noise_std: jax.Array
     seed: jax.Array
     mass_scale: jax.Array
@@ -130,6 +136,7 @@ class Scenario:
     velocity: str = _STATIC["velocity"]
     rcm_feedback: str = _STATIC["rcm_feedback"]
     residual_filter_hz: float = _STATIC["residual_filter_hz"]
+    fit_scale: bool = _STATIC["fit_scale"]
     compensation: str = _STATIC["compensation"]
     options: ControlOptions = _STATIC["options"]
     backend: str = _STATIC["backend"]
@@ -252,7 +259,13 @@ def _cross_checks(cfg: dict, source: str):
             "needs K_0 dt < 2 (stable) and < 1 (no ringing)"
         )
     nyquist = 0.5 / dt
-    for name in ("force.frequency", "force.frequency2", "contact.motion_hz", "contact.motion2_hz"):
+    for name in (
+        "force.frequency",
+        "force.frequency2",
+        "contact.motion_hz",
+        "contact.motion2_hz",
+        "reaction.dither_hz",
+    ):
         section, _, key = name.partition(".")
         if cfg[section][key] > nyquist:
             raise InputError(

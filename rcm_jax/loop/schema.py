@@ -198,6 +198,8 @@ FIELDS: tuple[Field, ...] = (
           high=1e5),
     Field("observer", "filter_hz", "float", (), 0.0, "Hz", "residual low-pass", "nonneg",
           to="residual_filter_hz", static=True, high=1e4),
+    Field("observer", "fit_scale", "bool", (), False, "", "fit a common model scale",
+          to="fit_scale", static=True),
     # timing: the program's step, length and logging stride; metrics start at settle_time
     Field("timing", "dt", "float", (), 1e-3, "s", "time step", "pos", to="dt", static=True,
           high=0.1, low=1e-7),
@@ -240,7 +242,7 @@ FIELDS: tuple[Field, ...] = (
           "nonneg", to="contact.motion2_hz", high=100.0),
     # reaction: how the estimated force moves the trocar reference (section 5.1)
     Field("reaction", "mode", "str", (), "off", "", "reaction",
-          ("off", "threshold", "admittance"), to="reaction", static=True),
+          ("off", "threshold", "admittance", "scheduled"), to="reaction", static=True),
     Field("reaction", "K_react", "float", (), 0.0, "m/(N s)", "K_react", "nonneg",
           to="K_react", high=100.0),
     Field("reaction", "threshold", "float", (), _T["reaction_threshold_N"], "N",
@@ -249,6 +251,19 @@ FIELDS: tuple[Field, ...] = (
           "nonneg", to="reaction_step", high=0.1),
     Field("reaction", "period", "float", (), 0.05, "s", "reaction period", "pos",
           to="reaction_period", high=1000.0),
+    # the scheduled admittance (mode "scheduled", rcm_jax.loop.step.scheduled_gain)
+    Field("reaction", "bandwidth", "float", (), 30.0, "1/s", "reaction bandwidth", "nonneg",
+          to="reaction_bandwidth", high=1e4),
+    Field("reaction", "integral", "float", (), 0.0, "1/s", "reaction integral gain", "nonneg",
+          to="reaction_integral", high=1e4),
+    Field("reaction", "dither_amp", "float", (), 2e-4, "m", "reaction dither amplitude",
+          "nonneg", to="dither_amp", high=0.005),
+    Field("reaction", "dither_hz", "float", (), 4.0, "Hz", "reaction dither frequency", "pos",
+          to="dither_hz", high=100.0),
+    Field("reaction", "lockin_hz", "float", (), 0.6, "Hz", "stiffness lock-in corner",
+          "nonneg", to="lockin_hz", high=100.0),
+    Field("reaction", "stiffness_max", "float", (), 5000.0, "N/m", "largest tissue stiffness",
+          "pos", to="stiffness_max", high=1e6),
     # sensing: encoder noise and the velocity estimate
     Field("sensing", "noise_std", "float", (), 0.0, "rad", "encoder noise std", "nonneg",
           to="noise_std", high=0.1),

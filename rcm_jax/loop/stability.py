@@ -11,8 +11,11 @@ by `|lambda|` per period (a time constant `-dt / ln|lambda|`) and turns by `arg 
 
 The state varied is what carries the loop's dynamics: the arm (q, qd), the reference chain
 (q_d, lambda), the observer (p_hat, r), the trocar reference, the previous measurement (for
-velocities by differences) and the filtered residual. Left out, as they are not dynamics: time,
-the noise's key, the compensated sum's rounding carry (`x_comp`) and the divergence flag.
+velocities by differences) and the filtered residual, and the scheduled reaction's integral
+part and its model-torque observer. Left out, as they are not dynamics: time, the noise's key,
+the compensated sum's rounding carry (`x_comp`) and the divergence flag; and, as estimates that
+settle over seconds and are frozen at their value (`static_case`), the scheduled reaction's
+lock-in and the common scale error's moments.
 
 A periodic or moving incision, a time-varying force and encoder noise are inputs of this map,
 not parts of its state: they do not change J except through the point it is taken at. The
@@ -47,7 +50,7 @@ import numpy as np
 from rcm_jax.core.params import ArmParams
 from rcm_jax.loop.arm import inputs_for, models_for
 from rcm_jax.loop.scenario import Scenario
-from rcm_jax.loop.step import LoopState, advance, init_state
+from rcm_jax.loop.step import LoopState, advance, frozen_estimates, init_state
 
 # the parts of the state that the linearisation varies: name -> its LoopState field path
 PARTS = (
@@ -58,6 +61,9 @@ PARTS = (
     ("observer p_hat", ("observer", "p_hat"), 7),
     ("observer r", ("observer", "r"), 7),
     ("trocar_ref", ("trocar_ref",), 3),
+    ("trocar_int", ("trocar_int",), 3),
+    ("model observer p_hat", ("model_torque", "p_hat"), 7),
+    ("model observer r", ("model_torque", "r"), 7),
     ("q_meas_prev", ("q_meas_prev",), 7),
     ("r_f", ("r_f",), 7),
 )
@@ -70,6 +76,9 @@ MEANING = {
     "observer p_hat": "the observer",
     "observer r": "the observer",
     "trocar_ref": "the trocar reference (reaction)",
+    "trocar_int": "the trocar reference (reaction)",
+    "model observer p_hat": "the observer (model torque)",
+    "model observer r": "the observer (model torque)",
     "q_meas_prev": "the arm (its last measurement)",
     "r_f": "the observer (its reported residual)",
 }
@@ -124,7 +133,11 @@ class Stability(NamedTuple):
 
 def static_case(sc: Scenario) -> Scenario:
     """`sc` with its inputs held still: the incision at rest at `p_inc0`, no applied force, no
-    encoder noise (the point `stability` linearises about; see the module docstring)."""
+    encoder noise (the point `stability` linearises about; see the module docstring). The
+    scheduled reaction (`reaction.mode = "scheduled"`) is linearised with its probe off and its
+    impedance estimate frozen at the value its lock-in converges to, `|k + i w d|` at the
+    probe's frequency (its own slow dynamics, seconds, are left out; measured, the estimate
+    settles about 10 % below that value, so the frozen gain is about 10 % low)."""
     zero = jnp.zeros_like
     f = sc.force
     force = dataclasses.replace(
@@ -140,7 +153,8 @@ def static_case(sc: Scenario) -> Scenario:
         motion_amp=zero(sc.contact.motion_amp),
         motion2_amp=zero(sc.contact.motion2_amp),
     )
-    return sc.replace(force=force, contact=contact, noise_std=zero(sc.noise_std))
+    out = sc.replace(force=force, contact=contact, noise_std=zero(sc.noise_std))
+    return frozen_estimates(out)
 
 
 def _get(s: LoopState, path):
@@ -150,7 +164,7 @@ def _get(s: LoopState, path):
 
 
 def state_vector(s: LoopState) -> jax.Array:
-    """The varied parts of a loop state (`PARTS`) as one vector (53,)."""
+    """The varied parts of a loop state (`PARTS`) as one vector (66,)."""
     return jnp.concatenate([jnp.ravel(_get(s, p)) for _, p, _ in PARTS])
 
 
@@ -162,7 +176,8 @@ def _with(s: LoopState, x: jax.Array) -> LoopState:
         if len(path) == 1:
             out = out._replace(**{path[0]: part})
         else:
-            out = out._replace(observer=out.observer._replace(**{path[1]: part}))
+            inner = getattr(out, path[0])._replace(**{path[1]: part})
+            out = out._replace(**{path[0]: inner})
     return out
 
 

@@ -60,13 +60,25 @@ from rcm_jax.core.kinematics import (
     tool_jacobians,
     tool_state,
 )
-from rcm_jax.core.observer import ObserverState, force_at_rcm, observer_init, observer_update
+from rcm_jax.core.observer import (
+    ObserverState,
+    force_at_rcm,
+    model_torque_update,
+    observer_init,
+    observer_update,
+    scale_moments,
+)
 from rcm_jax.core.params import ArmParams
 from rcm_jax.core.rcm import RCMTarget, p6_target, rcm_control, scheduled_value
 from rcm_jax.loop.physics import PHYSICS, Models
 from rcm_jax.loop.scenario import Scenario
 
 DIVERGED_Q = 1e3  # rad: a joint beyond this (or any non-finite state) flags divergence
+LOCKIN_STAGES = 4  # first-order low-passes in cascade after the demodulation
+LOCKIN_HIGHPASS_HZ = 2.0  # Hz: the corner of the high-pass before the demodulation
+# the high-pass's state (the force's and the position's x, y), then per stage the force's and
+# the position's (re, im)
+LOCKIN_SIZE = 4 + 4 * LOCKIN_STAGES
 
 
 class LoopState(NamedTuple):
@@ -74,12 +86,16 @@ class LoopState(NamedTuple):
 
     q: (7,) rad, qd: (7,) rad/s, the simulated arm. q_d: (7,) rad, the reference from the RCM
     law; lam: () fraction, its lambda; x_comp: (8,) rad and fraction, the compensation of the
-    compensated sum of [q_d; lam]. observer: `ObserverState`. trocar_ref: (3,) m, the reference
-    that reaction moves. q_meas_prev: (7,) rad, for velocity by differences. r_f: (7,) N*m,
-    the residual of the reported estimate (low-passed with `residual_filter_hz`, else the
-    observer's residual). key: the PRNG key
-    of the encoder noise. t: () s, = k dt. k: () int32 control steps taken (t from it: summing
-    dt drifts in float32). diverged: () bool.
+    compensated sum of [q_d; lam]. observer: `ObserverState`. model_torque: `ObserverState`, the
+    observer run without torque (`observer.fit_scale`; else it stays at its start); scale_fit:
+    (2,) (N*m)^2, the low-passed moments of the common scale error (`scale_moments`).
+    trocar_ref: (3,) m, the reference that reaction moves; trocar_int: (3,) m/s, the scheduled
+    reaction's integral part (the integral of its admittance's velocity). lockin:
+    (LOCKIN_SIZE,) the scheduled reaction's demodulated force and position (`lockin_update`;
+    zeros in the other modes). q_meas_prev: (7,) rad, for velocity by differences. r_f: (7,)
+    N*m, the residual of the reported estimate (low-passed with `residual_filter_hz`, else the
+    observer's residual). key: the PRNG key of the encoder noise. t: () s, = k dt. k: () int32
+    control steps taken (t from it: summing dt drifts in float32). diverged: () bool.
     """
 
     q: jax.Array
@@ -88,7 +104,11 @@ class LoopState(NamedTuple):
     lam: jax.Array
     x_comp: jax.Array
     observer: ObserverState
+    model_torque: ObserverState
+    scale_fit: jax.Array
     trocar_ref: jax.Array
+    trocar_int: jax.Array
+    lockin: jax.Array
     q_meas_prev: jax.Array
     r_f: jax.Array
     key: jax.Array
@@ -110,7 +130,8 @@ class Trajectory(NamedTuple):
     the unfiltered estimate). tau_ext: (S, 7) N*m true external joint torque J_c^T f_ext.
     residual: (S, 7) N*m observer residual r (unfiltered). tau_cmd: (S, 7) N*m commanded joint
     torque. e_rcm: (S,) m, |trocar_ref - P_rcm| of the simulated arm. e_task: (S,) m,
-    |t_d - P6| of the simulated arm. diverged: (S,) bool.
+    |t_d - P6| of the simulated arm. k_hat: (S,) N/m, the scheduled reaction's estimate of the
+    tissue's impedance (`stiffness_estimate`; 0 in the other modes). diverged: (S,) bool.
     """
 
     t: jax.Array
@@ -130,6 +151,7 @@ class Trajectory(NamedTuple):
     tau_cmd: jax.Array
     e_rcm: jax.Array
     e_task: jax.Array
+    k_hat: jax.Array
     diverged: jax.Array
 
 
@@ -164,7 +186,11 @@ def init_state(models: Models, sc: Scenario) -> LoopState:
         x_comp=jnp.zeros(8, q0.dtype),
         lam=sc.lambda0,
         observer=observer_init(models.nominal, q0, zeros),
+        model_torque=observer_init(models.nominal, q0, zeros),
+        scale_fit=jnp.zeros(2, q0.dtype),
         trocar_ref=sc.trocar_world,
+        trocar_int=jnp.zeros_like(sc.trocar_world),
+        lockin=jnp.zeros(LOCKIN_SIZE, q0.dtype),
         q_meas_prev=q0,
         r_f=zeros,
         key=jax.random.PRNGKey(sc.seed),
@@ -196,7 +222,9 @@ def compensation_torque(sc: Scenario, kin, s: LoopState) -> jax.Array:
         return s.observer.r
     st = tool_jacobians(kin)  # J_c is the linear Jacobian of P_rcm, a point of link 7
     p_rcm = st.p6 + s.lam * (st.p7 - st.p6)
-    return point_torque(kin, 7, p_rcm, force_at_rcm(kin, s.lam, s.observer.r))
+    r = fitted(sc, s.observer.r, scale_beta(sc, s.scale_fit), s.model_torque.r)
+    f = force_at_rcm(kin, s.lam, r)
+    return point_torque(kin, 7, p_rcm, f)
 
 
 def sense(sc: Scenario, s: LoopState) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -214,9 +242,10 @@ def task_target(nominal: ArmParams, sc: Scenario, s: LoopState, like=None) -> RC
     implementation (`rcm_jax.core.kinematics.rotate`)."""
     R, t = nominal.T_world_base[:3, :3], nominal.T_world_base[:3, 3]
     psi = sc.psi_d_world
+    p_ref = s.trocar_ref + dither(sc, s.t) if sc.reaction == "scheduled" else s.trocar_ref
     d = rotate(R.T, jnp.stack([jnp.cos(psi), jnp.sin(psi), jnp.zeros_like(psi)]), like)
     return RCMTarget(
-        rotate(R.T, s.trocar_ref - t, like),  # eq. 5.8
+        rotate(R.T, p_ref - t, like),  # eq. 5.8
         scheduled_value(sc.schedule_times, sc.schedule_values, s.t),
         sc.gamma_d,
         jnp.arctan2(d[1], d[0]),  # the azimuth about the world z, about the base z
@@ -247,20 +276,142 @@ def reported_residual(sc: Scenario, s: LoopState, r) -> jax.Array:
     return r
 
 
-def react(sc: Scenario, s: LoopState, f_react) -> jax.Array:
-    """The trocar reference (3,) m world moved (x, y) with the estimated world force f_react
-    (3,) N: the thesis code's fixed step per reaction period above a threshold, or the
-    admittance `dt K_react f`, or not at all."""
+SCALE_FIT_HZ = 0.5  # Hz: the low-pass of the scale error's moments (the scale is constant)
+
+
+def scale_beta(sc: Scenario, scale_fit) -> jax.Array:
+    """() the common scale error beta = 1 - s of the model (`scale_moments`) from its low-passed
+    moments `scale_fit` (2,), where `observer.fit_scale` is on; else 0."""
+    if not sc.fit_scale:
+        return jnp.zeros_like(scale_fit[0])
+    num, den = scale_fit[0], scale_fit[1]
+    return num / jnp.where(jnp.abs(den) > 1e-9, den, 1e-9)
+
+
+def fitted(sc: Scenario, r, beta, D) -> jax.Array:
+    """The residual r (7,) N*m with the common scale error `beta D` removed (`observer.fit_scale`),
+    or r itself."""
+    return r - beta * D if sc.fit_scale else r
+
+
+def dither(sc: Scenario, t) -> jax.Array:
+    """(3,) m world: the scheduled reaction's probe added to the trocar reference that the RCM
+    law tracks, a circle of radius `dither_amp` in the world xy plane at `dither_hz`."""
+    w = 2.0 * math.pi * sc.dither_hz * t
+    return sc.dither_amp * jnp.stack([jnp.cos(w), jnp.sin(w), jnp.zeros_like(w)])
+
+
+def _lowpass_gain(sc: Scenario):
+    """The lock-in's per-period low-pass gain and the cascade's response to a unit step at t."""
+    wl = 2.0 * math.pi * sc.lockin_hz
+    return -jnp.expm1(-wl * sc.dt), wl
+
+
+def lockin_update(sc: Scenario, s: LoopState, f_world, p_rel) -> jax.Array:
+    """The lock-in of the scheduled reaction: the world xy force estimate f_world (3,) N and the
+    RCM point's position p_rel (3,) m about the trocar's start (not about the reference, which
+    the reaction moves at the dither's frequency too), each high-passed (first order, corner
+    LOCKIN_HIGHPASS_HZ), taken as a complex number `x + i y`, turned by `exp(-i w t)` (w the
+    dither's) and low-passed by LOCKIN_STAGES first-order stages of corner `lockin_hz`. What
+    the probe moves comes out as a constant; the incision's motion (up to 1.5 Hz) and the noise
+    as a remainder attenuated by the high-pass and by about (corner / distance to the dither's
+    frequency) ** LOCKIN_STAGES. Force and position pass the same filters, so their ratio at
+    the probe is kept."""
+    w = 2.0 * math.pi * sc.dither_hz * s.t
+    c, sn = jnp.cos(w), jnp.sin(w)
+
+    def turned(v):
+        return jnp.stack([v[0] * c + v[1] * sn, v[1] * c - v[0] * sn])
+
+    alpha, _ = _lowpass_gain(sc)
+    beta = -math.expm1(-2.0 * math.pi * LOCKIN_HIGHPASS_HZ * sc.dt)
+    slow = s.lockin[:4]
+    raw = jnp.concatenate([f_world[:2], p_rel[:2]])
+    slow = slow + beta * (raw - slow)
+    fast = raw - slow
+    stages = s.lockin[4:].reshape(LOCKIN_STAGES, 4)
+    x = jnp.concatenate([turned(fast[:2]), turned(fast[2:])])
+    out = [slow]
+    for i in range(LOCKIN_STAGES):
+        x = stages[i] + alpha * (x - stages[i])
+        out.append(x)
+    return jnp.concatenate(out)
+
+
+def stiffness_estimate(sc: Scenario, s: LoopState) -> jax.Array:
+    """() N/m: the tissue's impedance magnitude |k + i w d| at the dither's frequency w, from
+    the lock-in (`lockin_update`): |demodulated force| / |demodulated position|, the force
+    corrected for the observer's lag (its smallest K_0: over-corrected on the other joints,
+    which overestimates, the safe side). Blended from `stiffness_max` while the lock-in
+    settles (the cascade's unit step response). Noise and the incision's remainder add to the
+    force's magnitude, so they err high as well. With `lockin_hz` 0 (the stability analysis's
+    static case) the estimate stays at `stiffness_max`."""
+    last = s.lockin[-4:]
+    f = jnp.sqrt(last[0] ** 2 + last[1] ** 2)
+    p = jnp.sqrt(last[2] ** 2 + last[3] ** 2)
+    w = 2.0 * math.pi * sc.dither_hz
+    lag = jnp.sqrt(1.0 + (w / jnp.min(sc.K_0)) ** 2)
+    ratio = f * lag / (p + 1e-3 * sc.dither_amp + 1e-12)
+    _, wl = _lowpass_gain(sc)
+    x = wl * s.t
+    term, total = jnp.ones_like(x), jnp.ones_like(x)
+    for n in range(1, LOCKIN_STAGES):
+        term = term * x / n
+        total = total + term
+    settled = 1.0 - jnp.exp(-x) * total
+    # geometric: the settling estimate is trusted in proportion on a log scale
+    return jnp.exp(settled * jnp.log(ratio + 1e-9) + (1.0 - settled) * jnp.log(sc.stiffness_max))
+
+
+def frozen_estimates(sc: Scenario) -> Scenario:
+    """`sc` with the scheduled reaction's probe off and its impedance estimate frozen at the
+    value its lock-in converges to, `|k + i w d|` at the probe's frequency (the linearisation's
+    static case, `rcm_jax.loop.stability.static_case`); other modes unchanged."""
+    if sc.reaction != "scheduled":
+        return sc
+    w = 2.0 * math.pi * sc.dither_hz
+    z = jnp.sqrt(sc.contact.stiffness**2 + (w * sc.contact.damping) ** 2)
+    zero = jnp.zeros_like
+    return sc.replace(
+        dither_amp=zero(sc.dither_amp),
+        lockin_hz=zero(sc.lockin_hz),
+        stiffness_max=jnp.maximum(z, 1e-6),
+    )
+
+
+def scheduled_gain(sc: Scenario, s: LoopState) -> jax.Array:
+    """() m/(N s): the scheduled admittance's gain `min(K_react, bandwidth / k_hat)` with k_hat
+    the impedance estimate (`stiffness_estimate`). Against tissue of impedance Z the
+    admittance's loop gain is `K_a |Z| / w`; holding `K_a |Z(i w_d)|` at `bandwidth` keeps the
+    outer loop's crossover near `bandwidth` whatever the tissue, where `rcm_jax.stability`
+    puts a fixed gain's boundary at a fixed product K_react k (and K_react d for damping)."""
+    k_hat = stiffness_estimate(sc, s)
+    return jnp.minimum(sc.K_react, sc.reaction_bandwidth / jnp.maximum(k_hat, 1e-9))
+
+
+def react(sc: Scenario, s: LoopState, f_react) -> tuple[jax.Array, jax.Array]:
+    """(The trocar reference (3,) m world, its integral part (3,) m/s) moved (x, y) with the
+    estimated world force f_react (3,) N: the thesis code's fixed step per reaction period
+    above a threshold, or the admittance `dt K_react f`, or the scheduled admittance with
+    integral action `dt (v + integral * sum dt v)`, `v = scheduled_gain f`, or not at all.
+
+    The integral makes the outer loop type 2: a breathing incision is followed with an error
+    that falls as (w / bandwidth)^2 instead of w / bandwidth, for a phase loss of about
+    atan(integral / bandwidth) at the crossover. Its equilibrium is still a zero estimated
+    force, as the pure admittance's."""
     t, dt = s.t, sc.dt
     xy = jnp.array([1.0, 1.0, 0.0], f_react.dtype)
     if sc.reaction == "threshold":
         # thesis code: a fixed step per control cycle of its simulator (reaction_period)
         tick = jnp.floor((t + dt) / sc.reaction_period) > jnp.floor(t / sc.reaction_period)
         move = sc.reaction_step * jnp.sign(f_react) * (jnp.abs(f_react) > sc.reaction_threshold)
-        return s.trocar_ref + xy * jnp.where(tick, move, 0.0)
+        return s.trocar_ref + xy * jnp.where(tick, move, 0.0), s.trocar_int
     if sc.reaction == "admittance":
-        return s.trocar_ref + dt * sc.K_react * xy * f_react
-    return s.trocar_ref
+        return s.trocar_ref + dt * sc.K_react * xy * f_react, s.trocar_int
+    if sc.reaction == "scheduled":
+        v = scheduled_gain(sc, s) * xy * f_react
+        return s.trocar_ref + dt * (v + sc.reaction_integral * s.trocar_int), s.trocar_int + dt * v
+    return s.trocar_ref, s.trocar_int
 
 
 def next_state(s: LoopState, q, qd, **fields) -> LoopState:
@@ -320,6 +471,7 @@ _ROW_SIZES = dict(
     tau_cmd=7,
     e_rcm=None,
     e_task=None,
+    k_hat=None,
     diverged=None,
 )
 
@@ -365,13 +517,15 @@ def logged_row(
 class RowInputs(NamedTuple):
     """What the log row of a period reads beside its start state and scenario: the measurement
     q_meas (7,) rad, the commanded torque tau (7,) N*m, this period's residuals r and r_f (7,)
-    N*m (raw, reported), the world force f_world (3,) N and its point p_local (3,) m of the
+    N*m (raw, reported), the common scale error's torque r_scale (7,) N*m (`scale_beta`), the
+    world force f_world (3,) N and its point p_local (3,) m of the
     simulated arm's DH frame 7."""
 
     q_meas: jax.Array
     tau: jax.Array
     r: jax.Array
     r_f: jax.Array
+    r_scale: jax.Array
     f_world: jax.Array
     p_local: jax.Array
 
@@ -407,10 +561,28 @@ def advance(models: Models, sc: Scenario, s: LoopState, impl: str = "array"):
     q, qd = PHYSICS[sc.backend](models, sc, s.q, s.qd, tau, f_world, p_local, kin=kin_true)
     # --- observer on this period's measurement and torque (eq. 4.10)
     obs = observer_update(nominal, sc.K_0, s.observer, q_meas, qd_meas, tau, dt, momentum=meas)
+    model = (
+        model_torque_update(nominal, sc.K_0, s.model_torque, meas, dt)
+        if sc.fit_scale
+        else s.model_torque
+    )
     r_f = reported_residual(sc, s, obs.r)
     # --- reaction: move the trocar reference (x, y) with the estimated world force; it reads
     # the unfiltered estimate: a low-pass's lag inside this loop makes the admittance oscillate
-    f_react = rotate(nominal.T_world_base[:3, :3], force_at_rcm(meas.kin, s.lam, obs.r), meas.kin)
+    R_wb = nominal.T_world_base[:3, :3]
+    scale_fit = s.scale_fit
+    if sc.fit_scale:
+        moments = jnp.stack(scale_moments(meas.kin, s.lam, obs.r, model.r, meas.n))
+        alpha = -math.expm1(-2.0 * math.pi * SCALE_FIT_HZ * dt)
+        scale_fit = scale_fit + alpha * (moments - scale_fit)
+    r_scale = scale_beta(sc, scale_fit) * model.r  # zeros without the fit
+    f_b = force_at_rcm(meas.kin, s.lam, fitted(sc, obs.r, 1.0, r_scale))
+    f_react = rotate(R_wb, f_b, meas.kin)
+    trocar_ref, trocar_int = react(sc, s, f_react)
+    lockin = s.lockin
+    if sc.reaction == "scheduled":
+        p_meas = tool_state(nominal, meas.kin, qd_meas, s.lam).p_rcm
+        lockin = lockin_update(sc, s, f_react, p_meas - sc.trocar_world)
     new = next_state(
         s,
         q,
@@ -419,13 +591,18 @@ def advance(models: Models, sc: Scenario, s: LoopState, impl: str = "array"):
         x_comp=x_comp,
         lam=lam,
         observer=obs,
-        trocar_ref=react(sc, s, f_react),
+        model_torque=model,
+        scale_fit=scale_fit,
+        trocar_ref=trocar_ref,
+        trocar_int=trocar_int,
+        lockin=lockin,
         q_meas_prev=q_meas,
         r_f=r_f,
         key=key,
         dt=dt,
     )
-    return new, RowInputs(q_meas, tau, obs.r, r_f, f_world, p_local), (meas.kin, kin_true)
+    ri = RowInputs(q_meas, tau, obs.r, r_f, r_scale, f_world, p_local)
+    return new, ri, (meas.kin, kin_true)
 
 
 def row(
@@ -440,8 +617,9 @@ def row(
     kin_m, kin_true = passes
     st_true = tool_state(true, kin_true, s.qd, s.lam)
     R_wb = nominal.T_world_base[:3, :3]
-    f_hat_b = force_at_rcm(kin_m, s.lam, ri.r_f)
-    wrench_b = force_at_rcm(kin_m, s.lam, ri.r_f, wrench=True)  # force, moment about the RCM
+    r_rep = fitted(sc, ri.r_f, 1.0, ri.r_scale)
+    f_hat_b = force_at_rcm(kin_m, s.lam, r_rep)
+    wrench_b = force_at_rcm(kin_m, s.lam, r_rep, wrench=True)  # force, moment about the RCM
     R7_m, _ = frame_of(kin_m, 7)
     R7, o7 = frame_of(kin_true, 7)
     p_app_b = rotate(R7, ri.p_local, kin_true) + o7
@@ -464,6 +642,7 @@ def row(
         tau_ext=point_torque(kin_true, 7, p_app_b, f_b),
         residual=ri.r,
         tau_cmd=ri.tau,
+        k_hat=stiffness_estimate(sc, s) if sc.reaction == "scheduled" else jnp.zeros_like(s.t),
     )
 
 
