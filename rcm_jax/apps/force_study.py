@@ -798,7 +798,8 @@ def _heldout_report(points: list[dict]) -> str:
         f"{HELDOUT_MASS['per link 0.8-1.2']}) x noise off/on, the incision moving 15 mm "
         "diagonally in xy at 0.3 Hz plus 1.5 mm vertically at 1 Hz (the reaction moves x and y "
         "only: the vertical motion stays in the distance). k_hat: the impedance estimate's "
-        "median over the window.",
+        "median over the window; it reads the impedance that the xy admittance meets, about "
+        "0.87 |k + i 2 pi 4 Hz d| (the contact acts across the shaft, which is inclined).",
         "",
         "| stiffness (N/m) | damping (N s/m) | mass | noise | contact off (N) | on (N) | target | "
         "RCM-incision max (mm) | k_hat (N/m) | lost |",

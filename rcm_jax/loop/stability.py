@@ -136,8 +136,9 @@ def static_case(sc: Scenario) -> Scenario:
     encoder noise (the point `stability` linearises about; see the module docstring). The
     scheduled reaction (`reaction.mode = "scheduled"`) is linearised with its probe off and its
     impedance estimate frozen at the value its lock-in converges to, `|k + i w d|` at the
-    probe's frequency (its own slow dynamics, seconds, are left out; measured, the estimate
-    settles about 10 % below that value, so the frozen gain is about 10 % low)."""
+    probe's frequency (its own slow dynamics, seconds, are left out). In closed loop the estimate
+    settles about 13 % below that value (`rcm_jax.loop.step.stiffness_estimate`: the contact
+    acts across the inclined shaft), so the frozen gain is about 13 % below the running one."""
     zero = jnp.zeros_like
     f = sc.force
     force = dataclasses.replace(

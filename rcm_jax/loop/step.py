@@ -344,8 +344,11 @@ def stiffness_estimate(sc: Scenario, s: LoopState) -> jax.Array:
     corrected for the observer's lag (its smallest K_0: over-corrected on the other joints,
     which overestimates, the safe side). Blended from `stiffness_max` while the lock-in
     settles (the cascade's unit step response). Noise and the incision's remainder add to the
-    force's magnitude, so they err high as well. With `lockin_hz` 0 (the stability analysis's
-    static case) the estimate stays at `stiffness_max`."""
+    force's magnitude, so they err high as well. It is the impedance that the xy admittance
+    sees: the contact acts across the shaft, which is inclined, so a world xy probe meets
+    about 0.87 |k + i w d| at the thesis's penetration angle (measured in
+    `results/rcm_under_force/study.md`, the held-out table's k_hat). With `lockin_hz` 0 (the
+    stability analysis's static case) the estimate stays at `stiffness_max`."""
     last = s.lockin[-4:]
     f = jnp.sqrt(last[0] ** 2 + last[1] ** 2)
     p = jnp.sqrt(last[2] ** 2 + last[3] ** 2)
