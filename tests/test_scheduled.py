@@ -169,6 +169,8 @@ def ends():
             docs[f"on {k:g}"] = _loop(fs._merge(*_contact(k, mass)))
             off = fs._merge(*_contact(k, mass), fs.NO_REACTION)
             docs[f"off {k:g}"] = _loop(off)
+        free = {"force": {"kind": "constant", "amplitude": 5.0, "t_on": 0.5}}
+        docs["free"] = _loop(free)  # a tool force, no tissue: nothing to comply with
         runs = fs._run(docs)
         fixed = {"reaction": {"mode": "admittance", "K_react": 50.0 / math.hypot(50, 125)}}
         runs |= {"fixed 5000": fs._run({"x": _loop(fs._merge(*_contact(5000.0), fixed))})["x"]}
@@ -194,6 +196,15 @@ def test_the_recommended_loop_holds_at_both_ends_of_the_stiffness_range(ends, k)
 @pytest.mark.float32
 def test_a_fixed_gain_that_holds_soft_tissue_runs_away_on_stiff_tissue(ends):
     assert fs.unstable(ends["fixed 5000"])
+
+
+@pytest.mark.float32
+def test_in_free_space_a_tool_force_moves_the_reference_no_further_than_its_bound(ends):
+    ref = ends["free"]["trocar_ref"]
+    reach = np.linalg.norm(ref - ref[0], axis=1)
+    assert float(reach.max()) <= 0.04 + 1e-6  # reaction.max_offset of the file
+    assert float(reach[-1]) > 0.03  # the admittance follows the tool's force: it cannot tell
+    assert not fs.unstable(ends["free"])
 
 
 @pytest.mark.float32

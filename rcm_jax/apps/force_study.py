@@ -651,6 +651,9 @@ def heldout_points(doc: dict) -> list[dict]:
             if not noise:
                 for n in FORCE_RUNS:
                     docs[f"{n} | {mass_name}"] = _merge(fam[n], mis)
+                # a tool force with the reaction on and no tissue: nothing to comply with
+                free = {"force": {"kind": "constant", "amplitude": FORCE_N, "t_on": T_ON}}
+                docs[f"free | {mass_name}"] = _merge(doc, free, mis)
             for k, d in itertools.product(HELDOUT_STIFFNESS, HELDOUT_DAMPING):
                 over = {"contact": {"stiffness": k, "damping": d} | HELDOUT_MOTION}
                 for mode in ("off", "on"):
@@ -670,6 +673,11 @@ def heldout_points(doc: dict) -> list[dict]:
                         lost=any(unstable(t) for t in force.values()),
                         **m,
                     )
+                )
+                free = runs[f"free | {mass_name}"]
+                drift = np.linalg.norm(free["trocar_ref"][-1] - free["trocar_ref"][0]) * 1e3
+                out.append(
+                    dict(kind="free", mass=mass_name, drift_mm=float(drift), lost=unstable(free))
                 )
             for k, d in itertools.product(HELDOUT_STIFFNESS, HELDOUT_DAMPING):
                 off, on = (runs[f"{x} | {k:g} | {d:g} | {mass_name}"] for x in ("off", "on"))
@@ -818,6 +826,13 @@ def _heldout_report(points: list[dict]) -> str:
             f"- {p['mass']}: RCM 1 s after 5 N {p['rcm_after_1s_worst_mm']:.3g} mm (worst "
             f"direction), breathing max {p['breathing_rcm_max_mm']:.3g} mm, constant-force "
             f"estimate {p['estimate_error_pct']:.3g} % off, lost {p['lost']}"
+        )
+    for p in (p for p in points if p["kind"] == "free"):
+        lines.append(
+            f"- {p['mass']}, a constant {FORCE_N:g} N on the tool in free space with the reaction "
+            f"on: the trocar reference moves {p['drift_mm']:.3g} mm (the admittance cannot tell "
+            f"the tool's force from the tissue's; `reaction.max_offset` bounds it), lost "
+            f"{p['lost']}"
         )
     lost = sum(p["lost"] for p in points)
     missed = sum(not contact_ok(p["off"], p["on"]) for p in contact)

@@ -117,6 +117,7 @@ class Scenario:
     dither_hz: jax.Array
     lockin_hz: jax.Array
     stiffness_max: jax.Array
+    max_offset: jax.Array
     noise_std: jax.Array
     seed: jax.Array
     mass_scale: jax.Array

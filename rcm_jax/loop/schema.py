@@ -264,6 +264,8 @@ FIELDS: tuple[Field, ...] = (
           "nonneg", to="lockin_hz", high=100.0),
     Field("reaction", "stiffness_max", "float", (), 5000.0, "N/m", "largest tissue stiffness",
           "pos", to="stiffness_max", high=1e6),
+    Field("reaction", "max_offset", "float", (), 0.04, "m", "largest reference offset", "pos",
+          to="max_offset", high=1.0),
     # sensing: encoder noise and the velocity estimate
     Field("sensing", "noise_std", "float", (), 0.0, "rad", "encoder noise std", "nonneg",
           to="noise_std", high=0.1),

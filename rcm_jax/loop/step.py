@@ -338,23 +338,30 @@ def lockin_update(sc: Scenario, s: LoopState, f_world, p_rel) -> jax.Array:
     return jnp.concatenate(out)
 
 
-def stiffness_estimate(sc: Scenario, s: LoopState) -> jax.Array:
-    """() N/m: the tissue's impedance magnitude |k + i w d| at the dither's frequency w, from
-    the lock-in (`lockin_update`): |demodulated force| / |demodulated position|, the force
-    corrected for the observer's lag (its smallest K_0: over-corrected on the other joints,
-    which overestimates, the safe side). Blended from `stiffness_max` while the lock-in
-    settles (the cascade's unit step response). Noise and the incision's remainder add to the
-    force's magnitude, so they err high as well. It is the impedance that the xy admittance
-    sees: the contact acts across the shaft, which is inclined, so a world xy probe meets
-    about 0.87 |k + i w d| at the thesis's penetration angle (measured in
-    `results/rcm_under_force/study.md`, the held-out table's k_hat). With `lockin_hz` 0 (the
-    stability analysis's static case) the estimate stays at `stiffness_max`."""
+def lockin_ratio(sc: Scenario, s: LoopState) -> jax.Array:
+    """() N/m: the lock-in's raw impedance reading (`lockin_update`), |demodulated force| /
+    |demodulated position|, the force corrected for the observer's lag (its smallest K_0:
+    over-corrected on the other joints, which overestimates, the safe side). Noise and the
+    incision's remainder add to the force's magnitude, so they err high as well. With
+    `lockin_hz` 0 (the stability analysis's static case) it reads `stiffness_max`."""
     last = s.lockin[-4:]
     f = jnp.sqrt(last[0] ** 2 + last[1] ** 2)
     p = jnp.sqrt(last[2] ** 2 + last[3] ** 2)
     w = 2.0 * math.pi * sc.dither_hz
     lag = jnp.sqrt(1.0 + (w / jnp.min(sc.K_0)) ** 2)
     ratio = f * lag / (p + 1e-3 * sc.dither_amp + 1e-12)
+    return jnp.where(sc.lockin_hz > 0, ratio, sc.stiffness_max)
+
+
+def stiffness_estimate(sc: Scenario, s: LoopState) -> jax.Array:
+    """() N/m: the tissue's impedance magnitude |k + i w d| at the dither's frequency w, the
+    lock-in's reading (`lockin_ratio`) blended on a log scale from `stiffness_max` while the
+    lock-in settles (the cascade's unit step response). It is the impedance that the xy
+    admittance sees: the contact acts across the shaft, which is inclined, so a world xy probe
+    meets about 0.87 |k + i w d| at the thesis's penetration angle (measured in
+    `results/rcm_under_force/study.md`, the held-out table's k_hat). With `lockin_hz` 0 the
+    estimate stays at `stiffness_max`."""
+    ratio = lockin_ratio(sc, s)
     _, wl = _lowpass_gain(sc)
     x = wl * s.t
     term, total = jnp.ones_like(x), jnp.ones_like(x)
@@ -362,7 +369,6 @@ def stiffness_estimate(sc: Scenario, s: LoopState) -> jax.Array:
         term = term * x / n
         total = total + term
     settled = 1.0 - jnp.exp(-x) * total
-    # geometric: the settling estimate is trusted in proportion on a log scale
     return jnp.exp(settled * jnp.log(ratio + 1e-9) + (1.0 - settled) * jnp.log(sc.stiffness_max))
 
 
@@ -387,7 +393,11 @@ def scheduled_gain(sc: Scenario, s: LoopState) -> jax.Array:
     the impedance estimate (`stiffness_estimate`). Against tissue of impedance Z the
     admittance's loop gain is `K_a |Z| / w`; holding `K_a |Z(i w_d)|` at `bandwidth` keeps the
     outer loop's crossover near `bandwidth` whatever the tissue, where `rcm_jax.stability`
-    puts a fixed gain's boundary at a fixed product K_react k (and K_react d for damping)."""
+    puts a fixed gain's boundary at a fixed product K_react k (and K_react d for damping).
+
+    With no tissue (free space: k_hat falls towards 0) the gain rises to K_react and a tool
+    force drives the reference until `reaction.max_offset` stops it (`react`): the
+    admittance cannot tell the tissue's force from the tool's."""
     k_hat = stiffness_estimate(sc, s)
     return jnp.minimum(sc.K_react, sc.reaction_bandwidth / jnp.maximum(k_hat, 1e-9))
 
@@ -396,7 +406,8 @@ def react(sc: Scenario, s: LoopState, f_react) -> tuple[jax.Array, jax.Array]:
     """(The trocar reference (3,) m world, its integral part (3,) m/s) moved (x, y) with the
     estimated world force f_react (3,) N: the thesis code's fixed step per reaction period
     above a threshold, or the admittance `dt K_react f`, or the scheduled admittance with
-    integral action `dt (v + integral * sum dt v)`, `v = scheduled_gain f`, or not at all.
+    integral action `dt (v + integral * sum dt v)`, `v = scheduled_gain f`, its reference kept
+    within `max_offset` of the trocar's start (`reaction.max_offset`), or not at all.
 
     The integral makes the outer loop type 2: a breathing incision is followed with an error
     that falls as (w / bandwidth)^2 instead of w / bandwidth, for a phase loss of about
@@ -413,7 +424,14 @@ def react(sc: Scenario, s: LoopState, f_react) -> tuple[jax.Array, jax.Array]:
         return s.trocar_ref + dt * sc.K_react * xy * f_react, s.trocar_int
     if sc.reaction == "scheduled":
         v = scheduled_gain(sc, s) * xy * f_react
-        return s.trocar_ref + dt * (v + sc.reaction_integral * s.trocar_int), s.trocar_int + dt * v
+        ref = s.trocar_ref + dt * (v + sc.reaction_integral * s.trocar_int)
+        # at most max_offset from the trocar's start; the integral held while at the bound
+        offset = ref - sc.trocar_world
+        reach = jnp.sqrt(jnp.sum(offset * offset) + 1e-30)
+        scale = jnp.minimum(1.0, sc.max_offset / reach)
+        held = scale < 1.0
+        integral = jnp.where(held, s.trocar_int, s.trocar_int + dt * v)
+        return sc.trocar_world + scale * offset, integral
     return s.trocar_ref, s.trocar_int
 
 
