@@ -233,3 +233,16 @@ def test_simulate_batch_of_the_recommended_file_logs_the_estimate():
         traj = sim.simulate(sc)
     assert float(traj.k_hat[0]) == pytest.approx(5000.0, rel=1e-5)
     assert np.all(np.isfinite(np.asarray(traj.k_hat)))
+
+
+@pytest.mark.float32
+def test_the_schedule_has_a_finite_gradient_from_the_zero_start():
+    sc = _scheduled(dither_amp=1e-4)
+    s = step.init_state(fs_models(sc), sc)
+
+    def gain(lock, t):
+        return step.scheduled_gain(sc, s._replace(lockin=lock, t=t))
+
+    for t in (0.0, 3.0):
+        g = jax.grad(gain)(jnp.zeros(step.LOCKIN_SIZE), jnp.asarray(t, jnp.float32))
+        assert np.all(np.isfinite(np.asarray(g)))

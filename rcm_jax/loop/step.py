@@ -345,8 +345,9 @@ def lockin_ratio(sc: Scenario, s: LoopState) -> jax.Array:
     incision's remainder add to the force's magnitude, so they err high as well. With
     `lockin_hz` 0 (the stability analysis's static case) it reads `stiffness_max`."""
     last = s.lockin[-4:]
-    f = jnp.sqrt(last[0] ** 2 + last[1] ** 2)
-    p = jnp.sqrt(last[2] ** 2 + last[3] ** 2)
+    # the floors keep the gradient finite at the zero start (sqrt'(0) is infinite)
+    f = jnp.sqrt(last[0] ** 2 + last[1] ** 2 + 1e-18)
+    p = jnp.sqrt(last[2] ** 2 + last[3] ** 2 + (1e-6 * sc.dither_amp) ** 2 + 1e-30)
     w = 2.0 * math.pi * sc.dither_hz
     lag = jnp.sqrt(1.0 + (w / jnp.min(sc.K_0)) ** 2)
     ratio = f * lag / (p + 1e-3 * sc.dither_amp + 1e-12)
