@@ -42,6 +42,7 @@ def test_every_scenario_attribute_is_declared_and_static_exactly_when_the_schema
         "rcm_feedback",
         "compensation",
         "residual_filter_hz",
+        "fit_scale",
         "options",
         "backend",
     }
@@ -69,6 +70,7 @@ def _changed(f: schema.Field):
         "contact.motion_amp": [0.01, 0.02, -0.03],  # m, within the 50 mm bound
         "contact.motion2_amp": [0.002, -0.001, 0.0],
         "reaction.step": 0.002,  # m, at most 0.1
+        "reaction.dither_amp": 1e-3,  # m, at most 5 mm
         "sensing.noise_std": 1e-4,  # rad, at most 0.1
     }
     if f.name in special:
@@ -173,6 +175,7 @@ def test_fields_that_fix_the_compiled_program():
         "timing.duration",
         "timing.log_every",
         "reaction.mode",
+        "observer.fit_scale",
         "sensing.velocity",
         "control.extended",
         "control.pinv",

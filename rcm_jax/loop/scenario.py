@@ -73,7 +73,10 @@ class Scenario:
     of the computed-torque joint controller; K_0 (7,) 1/s observer gains. Environment: force
     (ForceProfile, N at the RCM point); contact (TrocarContact). Reaction: K_react () m/(N*s)
     (admittance), reaction_threshold () N, reaction_step () m and reaction_period () s (thesis
-    threshold-step: one step per period, 50 ms being V-REP's default simulation step).
+    threshold-step: one step per period, 50 ms being V-REP's default simulation step);
+    the scheduled admittance (`rcm_jax.loop.step.scheduled_gain`): reaction_bandwidth () 1/s,
+    reaction_integral () 1/s, dither_amp () m and dither_hz () Hz of its probe, lockin_hz ()
+    Hz, stiffness_max () N/m (the estimate's start), max_offset () m (the reference's bound).
     Sensing: noise_std () rad encoder noise, seed () int. Mismatch of the simulated arm against
     the controller's model: mass_scale, com_scale, inertia_scale (7,) factors; joint_damping (7,)
     N*m*s/rad and coulomb (7,) N*m unmodelled friction. settle_time () s: metrics start here.
@@ -82,11 +85,14 @@ class Scenario:
     the external-torque compensation, in [0, 1] (above 1 it over-compensates: a negative
     stiffness against the tissue).
     Safety (`schema.Safety`, the `[safety]` keys): when the metrics call a run lost.
-    Static: dt s, n_substeps, duration s, log_every, reaction ('off'|'threshold'|'admittance'),
+    Static: dt s, n_substeps, duration s, log_every, reaction ('off'|'threshold'|'admittance'|
+    'scheduled'),
     velocity ('true'|'difference'), rcm_feedback ('reference'|'measured': the chain the RCM law
     reads), compensation ('none'|'residual'|'force'), residual_filter_hz (Hz; 0: off, else the
     corner of the first-order low-pass on the observer's residual before the force estimate and
-    the compensation read it), options (ControlOptions), backend ('model'|'mjx').
+    the compensation read it), fit_scale (bool: the force estimate fits a common scale error of
+    the model, `rcm_jax.core.observer.scale_moments`), options (ControlOptions), backend
+    ('model'|'mjx').
     The scenario-file key behind each attribute: `rcm_jax.loop.schema.FIELDS`.
 
     A pytree: the traced attributes are its leaves (under `simulate_batch`, each with a leading

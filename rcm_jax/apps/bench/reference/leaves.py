@@ -42,8 +42,21 @@ class Unsupported:
 UNSUPPORTED = {
     "reaction": Unsupported(
         static={"reaction": "off"},
-        inert=("K_react", "reaction_threshold", "reaction_step", "reaction_period"),
+        inert=(
+            "K_react",
+            "reaction_threshold",
+            "reaction_step",
+            "reaction_period",
+            "reaction_bandwidth",
+            "reaction_integral",
+            "dither_amp",
+            "dither_hz",
+            "lockin_hz",
+            "stiffness_max",
+            "max_offset",
+        ),
     ),
+    "common scale fit": Unsupported(static={"fit_scale": False}),
     "velocity by differences": Unsupported(static={"velocity": "true"}),
     "encoder noise": Unsupported(traced={"noise_std": 0.0}, inert=("seed",)),
     "trocar contact": Unsupported(
