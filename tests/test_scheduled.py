@@ -158,6 +158,22 @@ def _contact(k, mass=1.0, mode="on"):
     return contact, mis
 
 
+PER_LINK = {
+    "contact": {
+        "stiffness": 1035.2,
+        "damping": 12.2,
+        "motion_amp": [0.00892, 0.00119, 0.0],
+        "motion_hz": 0.1765,
+        "motion2_amp": [-0.00029, 0.000725, 0.001423],
+        "motion2_hz": 1.287,
+    },
+    "mismatch": {
+        "mass_scale": [0.8159, 1.1207, 1.184, 1.1416, 0.8203, 0.9355, 0.9272],
+        "inertia_scale": [0.8451, 1.0506, 1.119, 0.9255, 1.1451, 1.1189, 0.8517],
+    },
+}
+
+
 @pytest.fixture(scope="module")
 def ends():
     """The recommended loop at 50 N/m with a 20 % lighter arm and at 5000 N/m, with and
@@ -171,6 +187,11 @@ def ends():
             docs[f"off {k:g}"] = _loop(off)
         free = {"force": {"kind": "constant", "amplitude": 5.0, "t_on": 0.5}}
         docs["free"] = _loop(free)  # a tool force, no tissue: nothing to comply with
+        # one draw of `rcm_jax.apps.force_draws` (seed 7, member 8): every link mis-modelled by
+        # its own factor, stiff tissue; with the inertia error's limit and without it
+        for name, m_e in (("per link", None), ("per link, m_e 0", 0.0)):
+            over = fs._merge(PER_LINK, {} if m_e is None else {"reaction": {"inertia_error": m_e}})
+            docs[name] = _loop(over)
         runs = fs._run(docs)
         fixed = {"reaction": {"mode": "admittance", "K_react": 50.0 / math.hypot(50, 125)}}
         runs |= {"fixed 5000": fs._run({"x": _loop(fs._merge(*_contact(5000.0), fixed))})["x"]}
@@ -184,10 +205,14 @@ def ends():
 def test_the_recommended_loop_holds_at_both_ends_of_the_stiffness_range(ends, k):
     on, off = ends[f"on {k:g}"], ends[f"off {k:g}"]
     assert not fs.unstable(on)
-    assert fs.contact_ok(fs._contact_rms(off), fs._contact_rms(on))
     w = on["t"] >= fs.SETTLE
     distance = np.linalg.norm(on["p_rcm"][w] - on["trocar_true"][w], axis=1)
-    assert float(np.max(distance)) <= 1e-3
+    if k > 1000:  # stiff tissue: every target of the issue
+        assert fs.contact_ok(fs._contact_rms(off), fs._contact_rms(on))
+        assert float(np.max(distance)) <= 1e-3
+    else:  # soft tissue: the inertia error's limit leaves a slow crossover (3.2 /s at 50 N/m)
+        assert fs._contact_rms(on) < 0.8 * fs._contact_rms(off)
+        assert float(np.max(distance)) <= 15e-3
     # the estimate has left its start and lies within 25 % of the tissue's |Z| at 4 Hz
     z = math.hypot(k, 2 * math.pi * 4.0 * 5.0)
     assert float(np.median(on["k_hat"][w])) == pytest.approx(z, rel=0.25)
@@ -214,6 +239,25 @@ def test_without_the_scale_fit_a_lighter_arm_drags_the_reference_off(ends):
         np.max(np.abs(ends["unfit 50"]["trocar_ref"][-1] - ends["unfit 50"]["trocar_ref"][0]))
         > 0.02
     )
+
+
+@pytest.mark.float32
+def test_an_arm_mis_modelled_link_by_link_holds_only_with_the_inertia_error_limit(ends):
+    assert fs.unstable(ends["per link, m_e 0"])
+    held = ends["per link"]
+    assert not fs.unstable(held)
+    assert float(np.max(held["e_rcm"][held["t"] >= fs.SETTLE])) < 2e-3
+
+
+def test_the_bandwidth_is_limited_to_half_the_resonance_against_the_inertia_error():
+    sc = _scheduled(dither_amp=1e-4)
+    for m_e, k in ((0.0, 50.0), (1.2, 50.0), (1.2, 5000.0), (0.3, 700.0)):
+        dtype = sc.reaction_bandwidth.dtype
+        s = sc.replace(inertia_error=jnp.asarray(m_e, dtype))
+        got = float(step.robust_bandwidth(s, jnp.asarray(k, dtype)))
+        bw = float(sc.reaction_bandwidth)
+        want = bw if m_e == 0 else min(bw, 0.5 * math.sqrt(k / m_e))
+        assert got == pytest.approx(want, rel=1e-6)
 
 
 def test_the_force_study_refuses_a_bad_recommended_file_before_any_run(tmp_path):

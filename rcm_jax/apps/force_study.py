@@ -617,6 +617,7 @@ def run_study(
         rec = row_doc("recommended", "loop", None, recommended)
         text += _heldout_report(heldout_points(rec))
         text += _stability_report(recommended_stability(rec), rec["reaction"]["bandwidth"])
+        text += _draws_report(draw_points(rec))
     return atomic_write(out / "study.md", text)
 
 
@@ -763,6 +764,107 @@ def _stability_report(table: dict, bandwidth: float) -> str:
     return "\n".join(lines) + "\n"
 
 
+def draw_points(doc: dict) -> dict:
+    """The recommended loop over random draws of the whole envelope (`rcm_jax.apps.force_draws`),
+    with its `reaction.inertia_error` and without it (0), each member also without reaction:
+    {"inertia_error": (n,) kg, "stiffness": (n,), label: list of per-member dicts (contact off
+    and on N, RCM-incision max mm, lost), "stable": (n,) linearised spectral radii}."""
+    import jax
+
+    from rcm_jax.apps import force_draws
+    from rcm_jax.loop.stability import stability
+
+    docs = force_draws.draw_documents(doc, NOISE)
+    out = {
+        "inertia_error": force_draws.inertia_errors(docs),
+        "stiffness": np.array([d["contact"]["stiffness"] for d in docs]),
+        "setting": float(doc["reaction"].get("inertia_error", 0.0)),
+    }
+    variants = {"recommended": {}, "inertia_error = 0": {"reaction": {"inertia_error": 0.0}}}
+    runs = {}
+    for label, over in variants.items():
+        for i, d in enumerate(docs):
+            runs[f"on | {label} | {i}"] = _merge(d, over)
+    for i, d in enumerate(docs):
+        runs[f"off | {i}"] = _merge(d, NO_REACTION)
+    runs = _run(runs)
+    for label in variants:
+        points = []
+        for i in range(len(docs)):
+            off, on = runs[f"off | {i}"], runs[f"on | {label} | {i}"]
+            w = on["t"] >= SETTLE
+            dist = np.linalg.norm(on["p_rcm"][w] - on["trocar_true"][w], axis=1)
+            points.append(
+                dict(
+                    off=_contact_rms(off),
+                    on=_contact_rms(on),
+                    incision=float(np.max(dist) * 1e3),
+                    lost=unstable(on),
+                )
+            )
+        out[label] = points
+    with jax.enable_x64(True):
+        still = [_merge(d, {"sensing": {"noise_std": 0.0}}) for d in docs]
+        scs = [make_scenario(d, dtype=np.float64, source="draw") for d in still]
+        out["stable"] = np.asarray(stability(sim.stack(scs)).spectral_radius)
+    return out
+
+
+def _draws_report(draws: dict) -> str:
+    """The recommended loop over the envelope's random draws (`draw_points`)."""
+    from rcm_jax.apps import force_draws as fd
+
+    m_e = draws["inertia_error"]
+    lines = [
+        "",
+        "### Over random draws of the envelope, every link mis-modelled by its own factor",
+        "",
+        f"{len(m_e)} members drawn with seed {fd.DRAW_SEED} (`rcm_jax.apps.force_draws`; no "
+        "setting of the recommended file was chosen on them): stiffness "
+        f"{fd.DRAW_STIFFNESS[0]:g}-{fd.DRAW_STIFFNESS[1]:g} N/m (log-uniform), damping "
+        f"{fd.DRAW_DAMPING[0]:g}-{fd.DRAW_DAMPING[1]:g} N s/m, the incision moving "
+        f"{1e3 * fd.DRAW_MOTION_M[0]:g}-{1e3 * fd.DRAW_MOTION_M[1]:g} mm in xy at "
+        f"{fd.DRAW_MOTION_HZ[0]:g}-{fd.DRAW_MOTION_HZ[1]:g} Hz plus up to "
+        f"{1e3 * fd.DRAW_MOTION2_M[1]:g} mm in 3-D at {fd.DRAW_MOTION2_HZ[0]:g}-"
+        f"{fd.DRAW_MOTION2_HZ[1]:g} Hz, each link's mass and inertia scaled by its own factor "
+        f"in {fd.DRAW_MASS[0]:g}-{fd.DRAW_MASS[1]:g}, encoder noise up to {NOISE:g} rad with "
+        "velocities by differences. The arm's inertia error at the RCM point (the largest "
+        "|eigenvalue| of the operational-space inertias' difference, lateral and axial) is "
+        f"{m_e.min():.3g}-{m_e.max():.3g} kg (median {np.median(m_e):.3g}); the file's "
+        f"`reaction.inertia_error` is {draws['setting']:g} kg "
+        "(`rcm_jax.loop.step.robust_bandwidth`: the crossover at most half the tissue's "
+        "resonance against that mass).",
+        "",
+        "| setting | lost | contact target met | worst contact on/off | RCM-incision within "
+        "1 mm | worst RCM-incision (mm) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label in ("recommended", "inertia_error = 0"):
+        pts = draws[label]
+        met = sum(contact_ok(p["off"], p["on"]) for p in pts)
+        worst = max(p["on"] / max(p["off"], 1e-12) for p in pts)
+        within = sum(p["incision"] <= 1.0 for p in pts)
+        lines.append(
+            f"| {label} | {sum(p['lost'] for p in pts)} of {len(pts)} | {met} | {worst:.3g} | "
+            f"{within} | {max(p['incision'] for p in pts):.3g} |"
+        )
+    rho = draws["stable"]
+    k = draws["stiffness"]
+    soft = k < 300.0
+    rec = draws["recommended"]
+    soft_met = sum(contact_ok(p["off"], p["on"]) for p, s in zip(rec, soft, strict=True) if s)
+    lines += [
+        "",
+        f"Linearised (noise off, float64): {int(np.sum(rho >= 1))} of {len(rho)} members "
+        f"unstable, the largest spectral radius {rho.max():.5f}. Below 300 N/m the recommended "
+        f"loop meets the contact target at {soft_met} of {int(soft.sum())} members: there the "
+        "crossover that the inertia error leaves "
+        f"({0.5 * np.sqrt(50.0 / max(draws['setting'], 1e-9)):.2g} /s at 50 N/m) lies above the "
+        "incision's 0.6-3.1 /s by a small factor only.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 def _heldout_report(points: list[dict]) -> str:
     """The recommended loop's design and its values beside the grid (`heldout_points`)."""
     contact = [p for p in points if p["kind"] == "contact"]
@@ -796,8 +898,14 @@ def _heldout_report(points: list[dict]) -> str:
         "the inertial parameters, Atkeson, An and Hollerbach, IJRR 5(3), 1986; the scale is read "
         "from the residual that no force at the RCM point explains, with the model's bias "
         "torques as an instrumental variable, Soderstrom and Stoica 1983, since the residual "
-        "and the model torque share the encoder noise). The thesis's threshold step and the "
-        "fixed admittance stay as options (`reaction.mode`).",
+        "and the model torque share the encoder noise). What no fit removes, each link's own "
+        "error, reads as a force too: the RCM point's acceleration times the error of its "
+        "operational-space inertia, which closes a second loop through the admittance with its "
+        "phase turning at the tissue's resonance against that mass; the crossover is therefore "
+        "held at most at half of it, `sqrt(|Z| / inertia_error) / 2` "
+        "(`reaction.inertia_error`, `rcm_jax.loop.step.robust_bandwidth`; see the random draws "
+        "below: without it such arms run away). The thesis's threshold step and the fixed "
+        "admittance stay as options (`reaction.mode`).",
         "",
         "Beside the grid, values no setting was chosen at (the recommended loop only): tissue "
         f"stiffness {', '.join(f'{k:g}' for k in HELDOUT_STIFFNESS)} N/m x damping "

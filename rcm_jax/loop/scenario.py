@@ -76,7 +76,8 @@ class Scenario:
     threshold-step: one step per period, 50 ms being V-REP's default simulation step);
     the scheduled admittance (`rcm_jax.loop.step.scheduled_gain`): reaction_bandwidth () 1/s,
     reaction_integral () 1/s, dither_amp () m and dither_hz () Hz of its probe, lockin_hz ()
-    Hz, stiffness_max () N/m (the estimate's start), max_offset () m (the reference's bound).
+    Hz, stiffness_max () N/m (the estimate's start), max_offset () m (the reference's bound),
+    inertia_error () kg (the arm's inertia error that its bandwidth tolerates; 0: none).
     Sensing: noise_std () rad encoder noise, seed () int. Mismatch of the simulated arm against
     the controller's model: mass_scale, com_scale, inertia_scale (7,) factors; joint_damping (7,)
     N*m*s/rad and coulomb (7,) N*m unmodelled friction. settle_time () s: metrics start here.
@@ -124,6 +125,7 @@ class Scenario:
     lockin_hz: jax.Array
     stiffness_max: jax.Array
     max_offset: jax.Array
+    inertia_error: jax.Array
     noise_std: jax.Array
     seed: jax.Array
     mass_scale: jax.Array

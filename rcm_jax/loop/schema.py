@@ -266,6 +266,8 @@ FIELDS: tuple[Field, ...] = (
           "pos", to="stiffness_max", high=1e6),
     Field("reaction", "max_offset", "float", (), 0.04, "m", "largest reference offset", "pos",
           to="max_offset", high=1.0),
+    Field("reaction", "inertia_error", "float", (), 0.0, "kg", "tolerated inertia error",
+          "nonneg", to="inertia_error", high=100.0),
     # sensing: encoder noise and the velocity estimate
     Field("sensing", "noise_std", "float", (), 0.0, "rad", "encoder noise std", "nonneg",
           to="noise_std", high=0.1),

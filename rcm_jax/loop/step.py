@@ -222,7 +222,7 @@ def compensation_torque(sc: Scenario, kin, s: LoopState) -> jax.Array:
         return s.observer.r
     st = tool_jacobians(kin)  # J_c is the linear Jacobian of P_rcm, a point of link 7
     p_rcm = st.p6 + s.lam * (st.p7 - st.p6)
-    r = fitted(sc, s.observer.r, scale_beta(sc, s.scale_fit), s.model_torque.r)
+    r = s.observer.r - scale_beta(sc, s.scale_fit) * s.model_torque.r
     f = force_at_rcm(kin, s.lam, r)
     return point_torque(kin, 7, p_rcm, f)
 
@@ -286,12 +286,6 @@ def scale_beta(sc: Scenario, scale_fit) -> jax.Array:
         return jnp.zeros_like(scale_fit[0])
     num, den = scale_fit[0], scale_fit[1]
     return num / jnp.where(jnp.abs(den) > 1e-9, den, 1e-9)
-
-
-def fitted(sc: Scenario, r, beta, D) -> jax.Array:
-    """The residual r (7,) N*m with the common scale error `beta D` removed (`observer.fit_scale`),
-    or r itself."""
-    return r - beta * D if sc.fit_scale else r
 
 
 def dither(sc: Scenario, t) -> jax.Array:
@@ -389,18 +383,39 @@ def frozen_estimates(sc: Scenario) -> Scenario:
     )
 
 
+def robust_bandwidth(sc: Scenario, k_hat) -> jax.Array:
+    """() 1/s: the scheduled admittance's crossover against tissue of impedance k_hat () N/m,
+    `reaction.bandwidth`, or with `reaction.inertia_error` m_e > 0 kg at most
+    `sqrt(k_hat / m_e) / 2`: half the resonance of the tissue against a mass error m_e.
+
+    Why: the force estimate reads an error of the arm's inertia as a force, m_e times the RCM
+    point's acceleration, and the admittance turns that force into the reference's motion, which
+    the arm follows: a second loop, closed through the mass error, whose phase turns at the
+    tissue's resonance against it, `sqrt(k / m_e)`. With the crossover above it (a fixed
+    `bandwidth` on soft tissue) arms whose links are each mis-modelled by up to 20 % ran away;
+    with it at half the resonance for an m_e several times their error they did not, in closed
+    loop or linearised (`rcm_jax.stability`): `results/rcm_under_force/study.md`, "Over random
+    draws of the envelope". Soft tissue is then followed more slowly (at 50 N/m and
+    m_e = 1.2 kg the crossover is 3.2 /s instead of 50)."""
+    bandwidth = sc.reaction_bandwidth
+    m_e = sc.inertia_error
+    limit = 0.5 * jnp.sqrt(k_hat / jnp.where(m_e > 0, m_e, 1.0))
+    return jnp.where(m_e > 0, jnp.minimum(bandwidth, limit), bandwidth)
+
+
 def scheduled_gain(sc: Scenario, s: LoopState) -> jax.Array:
     """() m/(N s): the scheduled admittance's gain `min(K_react, bandwidth / k_hat)` with k_hat
-    the impedance estimate (`stiffness_estimate`). Against tissue of impedance Z the
-    admittance's loop gain is `K_a |Z| / w`; holding `K_a |Z(i w_d)|` at `bandwidth` keeps the
-    outer loop's crossover near `bandwidth` whatever the tissue, where `rcm_jax.stability`
-    puts a fixed gain's boundary at a fixed product K_react k (and K_react d for damping).
+    the impedance estimate (`stiffness_estimate`) and the bandwidth `robust_bandwidth`'s.
+    Against tissue of impedance Z the admittance's loop gain is `K_a |Z| / w`; holding
+    `K_a |Z(i w_d)|` at `bandwidth` keeps the outer loop's crossover near `bandwidth` whatever
+    the tissue, where `rcm_jax.stability` puts a fixed gain's boundary at a fixed product
+    K_react k (and K_react d for damping).
 
     With no tissue (free space: k_hat falls towards 0) the gain rises to K_react and a tool
     force drives the reference until `reaction.max_offset` stops it (`react`): the
     admittance cannot tell the tissue's force from the tool's."""
     k_hat = stiffness_estimate(sc, s)
-    return jnp.minimum(sc.K_react, sc.reaction_bandwidth / jnp.maximum(k_hat, 1e-9))
+    return jnp.minimum(sc.K_react, robust_bandwidth(sc, k_hat) / jnp.maximum(k_hat, 1e-9))
 
 
 def react(sc: Scenario, s: LoopState, f_react) -> tuple[jax.Array, jax.Array]:
@@ -598,7 +613,7 @@ def advance(models: Models, sc: Scenario, s: LoopState, impl: str = "array"):
         alpha = -math.expm1(-2.0 * math.pi * SCALE_FIT_HZ * dt)
         scale_fit = scale_fit + alpha * (moments - scale_fit)
     r_scale = scale_beta(sc, scale_fit) * model.r  # zeros without the fit
-    f_b = force_at_rcm(meas.kin, s.lam, fitted(sc, obs.r, 1.0, r_scale))
+    f_b = force_at_rcm(meas.kin, s.lam, obs.r - r_scale)
     f_react = rotate(R_wb, f_b, meas.kin)
     trocar_ref, trocar_int = react(sc, s, f_react)
     lockin = s.lockin
@@ -639,7 +654,7 @@ def row(
     kin_m, kin_true = passes
     st_true = tool_state(true, kin_true, s.qd, s.lam)
     R_wb = nominal.T_world_base[:3, :3]
-    r_rep = fitted(sc, ri.r_f, 1.0, ri.r_scale)
+    r_rep = ri.r_f - ri.r_scale
     f_hat_b = force_at_rcm(kin_m, s.lam, r_rep)
     wrench_b = force_at_rcm(kin_m, s.lam, r_rep, wrench=True)  # force, moment about the RCM
     R7_m, _ = frame_of(kin_m, 7)

@@ -54,6 +54,7 @@ UNSUPPORTED = {
             "lockin_hz",
             "stiffness_max",
             "max_offset",
+            "inertia_error",
         ),
     ),
     "common scale fit": Unsupported(static={"fit_scale": False}),
