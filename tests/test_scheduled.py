@@ -69,9 +69,9 @@ def test_the_torque_free_observer_converges_to_the_gravity_torque_at_rest(params
     )
 
 
-def _scheduled(**reaction):
+def _scheduled(dtype=np.float64, **reaction):
     doc = {"reaction": {"mode": "scheduled", **reaction}, "observer": {"K_0": [150.0] * 7}}
-    return make_scenario(doc, dtype=np.float64)
+    return make_scenario(doc, dtype=dtype)
 
 
 def test_the_lock_in_reads_back_the_impedance_beside_a_breathing_remainder():
@@ -281,7 +281,7 @@ def test_simulate_batch_of_the_recommended_file_logs_the_estimate():
 
 @pytest.mark.float32
 def test_the_schedule_has_a_finite_gradient_from_the_zero_start():
-    sc = _scheduled(dither_amp=1e-4)
+    sc = _scheduled(np.float32, dither_amp=1e-4)
     s = step.init_state(fs_models(sc), sc)
 
     def gain(lock, t):

@@ -562,6 +562,8 @@ def run_study(
 ) -> Path:
     """Run every row, write the CSV, the markdown report and the figures; returns the report.
     recommended_path: the recommended loop's scenario file (None: its row is left out)."""
+    import jax
+
     from rcm_jax.apps.files import atomic_write, write_csv
     from rcm_jax.loop.inputs import read_toml
 
@@ -603,6 +605,7 @@ def run_study(
         )
     if not rows:
         raise ValueError("force-study: no row to run (ROWS holds only tuned rows and no gains)")
+    jax.clear_caches()
     scan = stability_scan()
     comp = compensation_scan()
     check = mjx_check(row_doc("tuned" if tuned is not None else "fast", "arm + residual", tuned))
@@ -615,8 +618,12 @@ def run_study(
     text += _envelope_report(rows, envelopes)
     if recommended is not None:
         rec = row_doc("recommended", "loop", None, recommended)
+        # each part's programs are dropped before the next: the study compiles enough of them
+        # to run out of the host's memory maps (LLVM: "Unable to allocate section memory")
         text += _heldout_report(heldout_points(rec))
+        jax.clear_caches()
         text += _stability_report(recommended_stability(rec), rec["reaction"]["bandwidth"])
+        jax.clear_caches()
         text += _draws_report(draw_points(rec))
     return atomic_write(out / "study.md", text)
 
