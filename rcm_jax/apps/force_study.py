@@ -148,6 +148,20 @@ def _contact_rms(tr: dict) -> float:
     return float(np.sqrt(np.mean(np.sum(tr["f_ext"][tr["t"] >= SETTLE] ** 2, axis=1))))
 
 
+def _incision_max_mm(tr: dict) -> float:
+    """The RCM point's largest distance from the true incision over t >= SETTLE, mm."""
+    w = tr["t"] >= SETTLE
+    return float(np.max(np.linalg.norm(tr["p_rcm"][w] - tr["trocar_true"][w], axis=1)) * 1e3)
+
+
+def _contact_point(off: dict, on: dict) -> dict:
+    """One contact point of the recommended loop's tables: contact RMS without and with
+    reaction (N), the RCM point's largest distance from the incision (mm), lost."""
+    return dict(
+        off=_contact_rms(off), on=_contact_rms(on), incision=_incision_max_mm(on), lost=unstable(on)
+    )
+
+
 def _estimate_errors(tr: dict, amplitude: float) -> tuple[float, float]:
     """(RMS, bias) of f_hat - f_ext over t >= STEADY relative to `amplitude`: the RMS of
     |f_hat - f_ext| (the scatter included), and |mean f_hat - mean f_ext| (the scatter averaged
@@ -184,10 +198,7 @@ def row_metrics(runs: dict, noisy: dict) -> dict[str, float]:
         100 * (1 - out["contact_rms_on_N"] / off) if off > 0 else float("nan")
     )
     for key, name in (("max", "contact on"), ("tool_force", "contact on, tool force")):
-        tr = runs[name]
-        w = tr["t"] >= SETTLE
-        distance = np.linalg.norm(tr["p_rcm"][w] - tr["trocar_true"][w], axis=1)
-        out[f"incision_error_{key}_mm"] = float(np.max(distance) * 1e3)
+        out[f"incision_error_{key}_mm"] = _incision_max_mm(runs[name])
     out["diverged"] = float(any(unstable(tr) for tr in [*runs.values(), *noisy.values()]))
     return {k: out[k] for k in ROW_KEYS}
 
@@ -433,14 +444,12 @@ def envelope_points(label: str, doc: dict) -> list[dict]:
                     off, on = (
                         runs[f"contact {x} | {k:g} | {motion} | {m:g}"] for x in ("off", "on")
                     )
-                    w = on["t"] >= SETTLE
-                    distance = np.linalg.norm(on["p_rcm"][w] - on["trocar_true"][w], axis=1)
                     point = dict(row=label, kind="contact", stiffness_N_per_m=k, motion=motion)
                     point |= dict(mass_scale=m, noise=noise)
                     point |= dict(
                         contact_rms_off_N=_contact_rms(off), contact_rms_on_N=_contact_rms(on)
                     )
-                    point["incision_error_max_mm"] = float(np.max(distance) * 1e3)
+                    point["incision_error_max_mm"] = _incision_max_mm(on)
                     # the row's loop is the run with reaction; without it, stiff tissue and a
                     # large motion exceed the force bound by design (the reference run)
                     point["lost"] = unstable(on)
@@ -689,22 +698,10 @@ def heldout_points(doc: dict) -> list[dict]:
                 )
             for k, d in itertools.product(HELDOUT_STIFFNESS, HELDOUT_DAMPING):
                 off, on = (runs[f"{x} | {k:g} | {d:g} | {mass_name}"] for x in ("off", "on"))
-                w = on["t"] >= SETTLE
-                dist = np.linalg.norm(on["p_rcm"][w] - on["trocar_true"][w], axis=1)
-                out.append(
-                    dict(
-                        kind="contact",
-                        stiffness=k,
-                        damping=d,
-                        mass=mass_name,
-                        noise=noise,
-                        off=_contact_rms(off),
-                        on=_contact_rms(on),
-                        incision=float(np.max(dist) * 1e3),
-                        lost=unstable(on),
-                        k_hat=float(np.median(on["k_hat"][w])),
-                    )
-                )
+                point = dict(kind="contact", stiffness=k, damping=d, mass=mass_name, noise=noise)
+                point |= _contact_point(off, on)
+                point["k_hat"] = float(np.median(on["k_hat"][on["t"] >= SETTLE]))
+                out.append(point)
     return out
 
 
@@ -796,20 +793,10 @@ def draw_points(doc: dict) -> dict:
         runs[f"off | {i}"] = _merge(d, NO_REACTION)
     runs = _run(runs)
     for label in variants:
-        points = []
-        for i in range(len(docs)):
-            off, on = runs[f"off | {i}"], runs[f"on | {label} | {i}"]
-            w = on["t"] >= SETTLE
-            dist = np.linalg.norm(on["p_rcm"][w] - on["trocar_true"][w], axis=1)
-            points.append(
-                dict(
-                    off=_contact_rms(off),
-                    on=_contact_rms(on),
-                    incision=float(np.max(dist) * 1e3),
-                    lost=unstable(on),
-                )
-            )
-        out[label] = points
+        out[label] = [
+            _contact_point(runs[f"off | {i}"], runs[f"on | {label} | {i}"])
+            for i in range(len(docs))
+        ]
     with jax.enable_x64(True):
         still = [_merge(d, {"sensing": {"noise_std": 0.0}}) for d in docs]
         scs = [make_scenario(d, dtype=np.float64, source="draw") for d in still]
