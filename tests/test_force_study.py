@@ -553,7 +553,8 @@ def test_a_tuned_file_adds_the_tuned_row(small_study, study_without_tuned, tmp_p
     out, log = tmp_path / "study", []
     small_study.docs.clear()
     with jax.enable_x64(False), runtime.matmul_precision():
-        report = fs.run_study(out, tuned, log=log.append)
+        # the recommended loop's parts are the fixture's (and the same with a tuned file)
+        report = fs.run_study(out, tuned, log=log.append, recommended_path=None)
     rows = _csv_rows(out / "study.csv")
     assert [r["row"] for r in rows] == [
         "thesis gains, arm + residual",
@@ -571,14 +572,33 @@ def test_a_tuned_file_adds_the_tuned_row(small_study, study_without_tuned, tmp_p
 @pytest.mark.float32
 def test_the_cli_command(small_study, study_without_tuned, tmp_path, capsys):
     out = tmp_path / "cli_study"
-    assert cli.main(["force-study", "--out", str(out), "--tuned", "none"]) == 0
+    args = ["force-study", "--out", str(out), "--tuned", "none", "--recommended", "none"]
+    assert cli.main(args) == 0
     printed = capsys.readouterr().out
     assert f"force-study: wrote {out / 'study.md'}" in printed
     assert "tuned row is left out" in printed  # --tuned none: no tuned row, said so
+    assert "## The recommended loop" not in (out / "study.md").read_text()
     rows = _csv_rows(out / "study.csv")
     assert rows == _csv_rows(study_without_tuned["out"] / "study.csv")  # the same study
     for name in ("study.md", *FIGURES):
         assert (out / name).is_file(), name
+
+
+@pytest.mark.float32
+def test_the_recommended_loops_parts_are_reported(study_without_tuned):
+    """With the recommended file (the default), study.md holds its section: the held-out table,
+    the linearised map over stiffness and damping and the random draws of the envelope."""
+    text = (study_without_tuned["out"] / "study.md").read_text()
+    section = text.split("## The recommended loop: a scheduled admittance", 1)[1]
+    assert "Beside the grid, values no setting was chosen at" in section
+    assert "### Over random draws of the envelope" in section
+    masses = tuple(f"| {name} |" for name in fs.HELDOUT_MASS)
+    heldout = [
+        ln for ln in section.splitlines() if ln.startswith("| ") and any(m in ln for m in masses)
+    ]
+    n = len(fs.HELDOUT_STIFFNESS) * len(fs.HELDOUT_DAMPING) * len(fs.HELDOUT_MASS)
+    assert len(heldout) == n * len(fs.ENVELOPE_NOISE)  # a line per held-out point
+    assert "| recommended | " in section.split("### Over random draws", 1)[1]
 
 
 @pytest.mark.float32
