@@ -533,6 +533,24 @@ def test_loss_weights_reject_negative_and_non_finite():
     assert tune.LossWeights(rcm=0.0).rcm == 0.0
 
 
+@pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "sweeps").glob("tune_*.toml")))
+def test_every_shipped_tuning_file_loads(name):
+    """Each tuning file of sweeps/ passes the checks that `rcm-jax tune` makes before any work,
+    and the GPU variant of the recommended loop's worst case differs from the CPU file only in
+    its set's sizes."""
+    from rcm_jax.loop.budget import Limits
+
+    # the GPU files name --max-steps 1e9 in their run line
+    cfg = tune.load_tune_config(ROOT / "sweeps" / name, limits=Limits(max_steps=1e9))
+    assert cfg.set["n_train"] >= 1 and cfg.set["n_val"] >= 1 and cfg.steps >= 1
+    if name == "tune_recommended_worst_gpu.toml":
+        cpu = tune.load_tune_config(ROOT / "sweeps" / "tune_recommended_worst.toml")
+        assert (cfg.set["n_train"], cfg.set["n_val"]) == (4096, 512)
+        assert cfg.set | {"n_train": 24, "n_val": 16} == cpu.set
+        same = ("scenario", "params", "weights", "steps", "learning_rate", "horizon", "seed")
+        assert all(getattr(cfg, k) == getattr(cpu, k) for k in same)
+
+
 def test_shipped_default_tuning_file_loads():
     path = ROOT / "sweeps" / "tune_default.toml"
     doc = tomllib.loads(path.read_text())

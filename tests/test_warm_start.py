@@ -147,3 +147,33 @@ def test_stored_executables_are_keyed_on_statics_and_shapes_and_survive_damage(
         executables.use(None)
     _scaled_jit(jnp.arange(6.0), 3, True)  # off: the plain jit, nothing read or written
     assert len(loads) == 6 and len(list(tmp_path.glob("*.exe"))) == 3
+
+
+def test_a_program_in_jaxs_cache_but_not_in_the_folder_is_stored_so_that_it_loads(tmp_path):
+    """JAX's persistent cache holds the rollout but the folder does not (here: a first run with
+    a JAX cache of the user's own in the same folder; in use: an edit of rcm_jax's source changes
+    the folder's key, not the program). The run that stores it in the folder, and the next run
+    that loads it from there, give the first run's trajectory. An executable that JAX's cache
+    had loaded, stored as it was, failed to run in the next process ("Function ... not found",
+    jaxlib 0.10, CPU)."""
+    scenario = tmp_path / "tiny.toml"
+    scenario.write_text(TINY)
+    cache = tmp_path / "cache"
+    base = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COMPILATION", "RCM_JAX"))}
+    base["JAX_PLATFORMS"] = "cpu"
+    for k in range(3):
+        if k == 0:  # JAX's cache alone (the user's own: rcm_jax leaves it as it is)
+            env = {**base, "JAX_COMPILATION_CACHE_DIR": str(cache)}
+        else:
+            env = {**base, "RCM_JAX_CACHE_DIR": str(cache)}
+        cmd = [sys.executable, "-m", "rcm_jax", "simulate", str(scenario)]
+        cmd += ["--out", str(tmp_path / f"out{k}")]
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, (k, out.stderr[-2000:])
+        if k == 0:
+            assert any(p.name.endswith("-cache") for p in cache.iterdir()), "JAX's cache is empty"
+            assert not (cache / "executables").exists()
+    assert list((cache / "executables").glob("*.exe"))
+    first, last = (np.load(tmp_path / f"out{k}" / "trajectory.npz") for k in (0, 2))
+    for name in first.files:
+        np.testing.assert_array_equal(first[name], last[name], err_msg=name)

@@ -101,10 +101,24 @@ def call(fn, top, jit_kwargs: dict, options, args: tuple):
     key = h.hexdigest()[:40]
     exe = _LOADED.get(key) or _load(key)
     if exe is None:
-        exe = top.lower(*args).compile()
+        exe = _compile(top, args)
         _save(key, exe)
     _LOADED[key] = exe
     return exe(*dynamic)
+
+
+def _compile(top, args):
+    """`top` compiled for `args` by XLA itself, never read from JAX's persistent compilation
+    cache: an executable that the cache loaded serializes without parts of its code on the CPU
+    (jaxlib 0.10: a later process that loads it fails with "Function ... not found"), and the
+    cache holds the program whenever this folder's key changed but the program did not (an
+    edit of rcm_jax's source, another static argument of the same program)."""
+    enabled = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    try:
+        return top.lower(*args).compile()
+    finally:
+        jax.config.update("jax_enable_compilation_cache", enabled)
 
 
 def _load(key: str):
