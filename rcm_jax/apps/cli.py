@@ -227,12 +227,17 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_tune(args) -> int:
+    import dataclasses
     import time
 
     from rcm_jax.apps.files import check_output_dir, store_lock
     from rcm_jax.apps.tuning import load_tune_config, random_search, run_tuning, write_report
+    from rcm_jax.loop.inputs import InputError
 
     cfg = load_tune_config(args.file, limits=_limits(args))
+    weights = dataclasses.asdict(cfg.weights)
+    if not any(v for k, v in weights.items() if k != "worst_fraction"):
+        raise InputError(f"{args.file} [loss]: every weight is 0; the loss would weigh nothing")
     out = check_output_dir(args.out)
     with store_lock(out, "tuning folder"):
         result = run_tuning(cfg, checkpoint=out / "checkpoint.npz")
@@ -272,11 +277,21 @@ def _cmd_mjcf(args) -> int:
 
 def _cmd_force_study(args) -> int:
     from rcm_jax.apps.files import check_output_dir
-    from rcm_jax.apps.force_study import run_study
+    from rcm_jax.apps.force_study import DEFAULT_TUNED, load_recommended, run_study
+    from rcm_jax.loop.inputs import InputError
+    from rcm_jax.loop.scenario import load_fragment, validate
 
     check_output_dir(args.out, "--out")
-    tuned = None if args.tuned in ("", "none") else Path(args.tuned)
+    if args.tuned is None:  # the default: its row is left out (and said so) where it is missing
+        tuned = DEFAULT_TUNED
+    else:
+        tuned = None if args.tuned in ("", "none") else Path(args.tuned)
+        if tuned is not None and not tuned.is_file():
+            raise InputError(f"--tuned {tuned}: no such file (none: no tuned row)")
+    if tuned is not None and tuned.is_file():  # checked before any run, named by the option
+        validate(load_fragment(tuned, source=f"--tuned {tuned}"), f"--tuned {tuned}")
     rec = None if args.recommended in ("", "none") else Path(args.recommended)
+    load_recommended(rec)
     report = run_study(Path(args.out), tuned, recommended_path=rec)
     print(f"force-study: wrote {report} and its CSV and figures")
     return 0
@@ -450,8 +465,9 @@ def _parser() -> _Parser:
     p.add_argument("--out", default="results/rcm_under_force")
     p.add_argument(
         "--tuned",
-        default="results/rcm_under_force/tuning/tuned_gains.toml",
-        help="the tuned row's gains (`rcm-jax tune sweeps/tune_force.toml`); none: no such row",
+        help="the tuned row's gains (default: results/rcm_under_force/tuning/tuned_gains.toml, "
+        "from `rcm-jax tune sweeps/tune_force.toml`, its row left out where it is missing); "
+        "none: no such row",
     )
     p.add_argument(
         "--recommended",

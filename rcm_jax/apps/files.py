@@ -14,6 +14,7 @@ import os
 import socket
 import stat
 import sys
+import tempfile
 import time
 import zipfile
 import zlib
@@ -69,8 +70,9 @@ def markdown_table(rows: list[dict], fmt=str) -> list[str]:
 def check_output_dir(path: str | Path | None, option: str = "--out") -> Path:
     """`path` as a Path if it can be a command's output folder: a non-empty name that is an
     existing writable folder, or one that can be created (no file along the way, the first
-    existing ancestor a writable folder); else an `InputError` naming `option` and the path.
-    Creates nothing."""
+    existing ancestor a writable folder in which a folder can be made: tried with a temporary
+    one, removed at once, since permission bits do not tell, e.g. under /proc); else an
+    `InputError` naming `option` and the path. Leaves nothing behind."""
     if path is None or str(path).strip() == "":
         raise InputError(f"{option}: expected a folder name, got an empty string")
     p = probe = Path(path)
@@ -89,6 +91,12 @@ def check_output_dir(path: str | Path | None, option: str = "--out") -> Path:
         probe = probe.parent
     if not os.access(probe, os.W_OK | os.X_OK):
         raise InputError(f"{where}: {probe} is not writable")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".rcm_jax_probe.", dir=probe))
+    except OSError as err:
+        raise InputError(
+            f"{where}: cannot make a folder in {probe} ({err.strerror or err})"
+        ) from None
     return p
 
 

@@ -26,6 +26,8 @@ if TYPE_CHECKING:
     from rcm_jax.loop.scenario import Scenario
 
 SUFFIXES = (".mp4", ".gif")
+GIF_FPS = (100.0 / 65535, 50.0)  # frames per second a GIF's centisecond delays can hold
+MP4_FPS = (1.0, 240.0)
 
 
 def check_video_path(path: str | Path, option: str = "path") -> Path:
@@ -47,14 +49,22 @@ def check_video_path(path: str | Path, option: str = "path") -> Path:
 
 def check_frame_options(width, height, fps, suffix: str) -> None:
     """`InputError` unless width and height are pixel counts in [16, 4096] (even for MP4's
-    yuv420p) and fps a number of frames per second in (0, 240]."""
+    yuv420p) and fps a number of frames per second that the writer can store (`GIF_FPS`,
+    `MP4_FPS`)."""
     for name, v in (("width", width), ("height", height)):
         if not isinstance(v, int | np.integer) or not 16 <= v <= 4096:
             raise InputError(f"{name}: expected an integer number of pixels in [16, 4096], got {v}")
         if suffix == ".mp4" and v % 2:
             raise InputError(f"{name} {v}: H.264 (yuv420p) MP4 needs an even number of pixels")
-    if not (isinstance(fps, int | float) and math.isfinite(fps) and 0 < fps <= 240):
-        raise InputError(f"fps: expected a number in (0, 240], got {fps}")
+    low, high = GIF_FPS if suffix == ".gif" else MP4_FPS
+    if not (isinstance(fps, int | float) and math.isfinite(fps) and low <= fps <= high):
+        why = (
+            "a GIF stores each frame's delay in hundredths of a second (at most 655.35 s; "
+            "viewers show shorter delays than 0.02 s slower)"
+            if suffix == ".gif"
+            else "an MP4 (H.264) plays at least one frame per second"
+        )
+        raise InputError(f"fps {fps}: expected a number in [{low:g}, {high:g}] ({why})")
 
 
 def frame_samples(t: ArrayLike, fps: float, t_start=None, t_end=None) -> np.ndarray:
@@ -119,6 +129,16 @@ def load_render_scenario(
     from rcm_jax.loop.scenario import make_scenario, merge_config
 
     doc, _ = read_toml(path)
+    if duration is not None:
+        from rcm_jax.loop.schema import defaults
+
+        step = defaults()["timing"] | (doc["timing"] if isinstance(doc.get("timing"), dict) else {})
+        dt, every = step["dt"], step["log_every"]
+        if isinstance(dt, int | float) and isinstance(every, int) and not duration >= dt * every:
+            raise InputError(
+                f"--duration {duration:g} s: shorter than one logged sample of the run "
+                f"(timing.dt {dt:g} s x timing.log_every {every}); nothing to show"
+            )
     # a section that is no table is left for validation to name
     if gains and all(isinstance(v, dict) for v in doc.values()):
         doc = merge_config(doc, gains)
