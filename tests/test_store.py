@@ -641,6 +641,25 @@ def test_without_meta_another_chunk_size_is_refused_not_recomputed(ref, tmp_path
     assert _snapshot(out) == before  # nothing set aside as "misplaced"
 
 
+def test_a_meta_json_with_another_chunk_size_keeps_the_sound_chunks(ref, tmp_path):
+    """meta.json edited to say chunk = 3 (the store was run with 1): its chunks say what they
+    are, so none is set aside or recomputed; meta.json is rebuilt with their size, and the
+    store's table stays the reference's."""
+    out = _copy(ref, tmp_path)
+    meta = json.loads((out / "meta.json").read_text())
+    chunks = {p.name: p.read_bytes() for p in (out / "chunks").glob("chunk_*.npz")}
+    meta["chunk"] = 3
+    (out / "meta.json").write_text(json.dumps(meta))
+    result, lines = _run(ref.sweep, out)
+    assert result["complete"]
+    assert any("meta.json says chunk = 3" in ln and "chunks are trusted" in ln for ln in lines)
+    assert not (out / "chunks" / "damaged").exists(), lines  # nothing set aside as misplaced
+    after = {p.name: p.read_bytes() for p in (out / "chunks").glob("chunk_*.npz")}
+    assert after == chunks  # none recomputed
+    assert json.loads((out / "meta.json").read_text())["chunk"] == 1
+    assert (out / "members.csv").read_bytes() == ref.csv
+
+
 def test_a_chunk_never_holds_more_members_than_the_sweep(tmp_path):
     """--chunk 10**6 for 8 members is a chunk of 8 (no padding to a million rollouts), and a
     chunk whose trajectories exceed the memory limit is refused before anything compiles."""

@@ -58,7 +58,7 @@ def _run_locked(sweep, out, chunk, max_chunks, n_devices, log, stream, primary) 
     meta_path = out / "meta.json"
     if primary:  # only the lock holder reads, repairs and judges the store
         meta = store.read_meta(out, log=log)
-        size = store.check_resumable(out, meta, sweep, chunk) if meta is not None else None
+        size = store.check_resumable(out, meta, sweep) if meta is not None else None
         size, trusted = store.scan_chunks(out, sweep, size, log=log)
         store.check_chunk_size(out, size, chunk)  # without meta.json: the chunks' own size
     else:

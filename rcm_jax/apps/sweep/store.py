@@ -108,9 +108,10 @@ def check_chunk_size(out: Path, size: int | None, chunk: int | None) -> None:
         raise ValueError(f"{out}: was run with chunk = {size}; resume with the same chunk")
 
 
-def check_resumable(out: Path, meta: dict, sweep: Sweep, chunk: int | None) -> int:
-    """The chunk size of an existing store `out` (meta.json `meta`) that `sweep` may resume;
-    ValueError if it holds another sweep file's results, other code's, or another chunk size."""
+def check_resumable(out: Path, meta: dict, sweep: Sweep) -> int:
+    """The chunk size that meta.json `meta` of an existing store `out` says (the chunks' own
+    word decides: `scan_chunks`); ValueError if it holds another sweep file's results or other
+    code's."""
     if meta.get("sweep_hash") != sweep.digest:
         raise ForeignStoreError(
             f"{out}: holds results of a different sweep file (hash {meta.get('sweep_hash')}, "
@@ -122,9 +123,7 @@ def check_resumable(out: Path, meta: dict, sweep: Sweep, chunk: int | None) -> i
             f"this code {this_code}); resuming would mix results of two "
             "versions: use another --out or remove the directory"
         )
-    size = int(meta["chunk"])
-    check_chunk_size(out, size, chunk)
-    return size
+    return int(meta["chunk"])
 
 
 def chunk_provenance(sweep: Sweep, i: int, size: int, run_id: str) -> dict:
@@ -157,10 +156,10 @@ def scan_chunks(out: Path, sweep: Sweep, size: int | None, log=print) -> tuple[i
     """(chunk size, {chunk number: run id}) of the trusted chunks of the store `out`.
 
     A chunk is trusted on its own provenance alone: its checksum holds, and it names this sweep
-    file's hash, this code's hash, its own position and the chunk size (`size`, or, when no
-    meta.json says it, the size the chunks agree on). A damaged or misplaced chunk is set aside
-    (`rcm_jax.apps.files.set_aside`) to be recomputed; a sound chunk of another sweep file or
-    other code refuses the whole store (ForeignStoreError)."""
+    file's hash, this code's hash, its own position and the chunk size (the size the sound
+    chunks agree on, whatever meta.json's `size` says; else `size`). A damaged or misplaced
+    chunk is set aside (`rcm_jax.apps.files.set_aside`) to be recomputed; a sound chunk of
+    another sweep file or other code refuses the whole store (ForeignStoreError)."""
     this_code = code_hash()
     sound: dict[int, dict] = {}
     for i, path in chunk_files(out).items():
@@ -180,9 +179,16 @@ def scan_chunks(out: Path, sweep: Sweep, size: int | None, log=print) -> tuple[i
                 "use another --out or remove the directory"
             )
         sound[i] = dict(prov, _arrays=arrays, _path=path)
+    sizes = sorted({p.get("chunk_size") for p in sound.values()}, key=str)
+    agreed = sizes[0] if len(sizes) == 1 and isinstance(sizes[0], int) else None
+    if agreed is not None and size is not None and agreed != size:
+        log(
+            f"{out}: meta.json says chunk = {size}, its {len(sound)} sound chunks say "
+            f"{agreed}: the chunks are trusted and meta.json is rebuilt"
+        )
+        size = agreed
     if size is None and sound:
-        sizes = sorted({p.get("chunk_size") for p in sound.values()}, key=str)
-        size = sizes[0] if len(sizes) == 1 and isinstance(sizes[0], int) else None
+        size = agreed
         if size is None:
             raise ForeignStoreError(
                 f"{out}: its chunks disagree on the chunk size ({sizes}) and meta.json is gone; "
@@ -233,6 +239,7 @@ def rebuilt_meta(meta: dict | None, sweep: Sweep, size: int, n_chunks: int, trus
         out.update(varied=[a.field for a in sweep.axes], created=now(), runs=[], rebuilt=now())
     else:
         out = dict(meta)
+    out.update(chunk=size, n_chunks=n_chunks)  # the chunks' own word, not meta.json's
     out["done_chunks"] = sorted(trusted)
     out["complete"] = len(trusted) == n_chunks
     counts = Counter(trusted.values())
