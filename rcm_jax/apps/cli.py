@@ -54,15 +54,19 @@ def _limits(args):
     return Limits(args.max_steps, args.max_members, args.max_gb * 1e9)
 
 
-def _gains(args):
-    """The `--gains` fragment with its values checked (before the first computation), or None."""
+def _fragment(path, option: str) -> dict:
+    """The scenario fragment at `path` with its keys and values checked before the first
+    computation; errors name `option` and the path."""
     from rcm_jax.loop.scenario import load_fragment, validate
 
-    if not args.gains:
-        return None
-    gains = load_fragment(args.gains, source=f"--gains {args.gains}")
-    validate(gains, f"--gains {args.gains}")
-    return gains
+    doc = load_fragment(path, source=f"{option} {path}")
+    validate(doc, f"{option} {path}")
+    return doc
+
+
+def _gains(args):
+    """The `--gains` fragment with its values checked (before the first computation), or None."""
+    return _fragment(args.gains, "--gains") if args.gains else None
 
 
 def _scenario_out(args, what: str, default: str):
@@ -279,7 +283,6 @@ def _cmd_force_study(args) -> int:
     from rcm_jax.apps.files import check_output_dir
     from rcm_jax.apps.force_study import DEFAULT_TUNED, load_recommended, run_study
     from rcm_jax.loop.inputs import InputError
-    from rcm_jax.loop.scenario import load_fragment, validate
 
     check_output_dir(args.out, "--out")
     if args.tuned is None:  # the default: its row is left out (and said so) where it is missing
@@ -289,7 +292,7 @@ def _cmd_force_study(args) -> int:
         if tuned is not None and not tuned.is_file():
             raise InputError(f"--tuned {tuned}: no such file (none: no tuned row)")
     if tuned is not None and tuned.is_file():  # checked before any run, named by the option
-        validate(load_fragment(tuned, source=f"--tuned {tuned}"), f"--tuned {tuned}")
+        _fragment(tuned, "--tuned")
     rec = None if args.recommended in ("", "none") else Path(args.recommended)
     load_recommended(rec)
     report = run_study(Path(args.out), tuned, recommended_path=rec)
