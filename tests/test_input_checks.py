@@ -121,3 +121,35 @@ def test_a_loss_that_weighs_nothing_is_refused(tmp_path, capsys, monkeypatch):
     out = tmp_path / "tuning"
     _refused(["tune", str(path), "--out", str(out)], capsys, f"{path} [loss]", "every weight is 0")
     assert not out.exists()
+
+
+def test_load_tune_config_refuses_a_loss_that_weighs_nothing():
+    from rcm_jax.apps import tuning
+
+    doc = {"loss": dict.fromkeys(("estimation", "rcm", "task", "torque"), 0.0)}
+    doc["loss"].update(joint_limit=0.0, contact=0.0, safety=0.0)
+    with pytest.raises(InputError, match=r"\[loss\]: every weight is 0"):
+        tuning.load_tune_config(doc)
+
+
+def _scenario(tmp_path, text: str) -> str:
+    path = tmp_path / "scenario.toml"
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.parametrize("command", ["simulate", "render"])
+def test_a_force_that_starts_after_the_end_is_refused(tmp_path, capsys, nothing_runs, command):
+    """The default onset (1 s) in a 0.5 s run, as a user who sets only the force's kind."""
+    path = _scenario(tmp_path, '[timing]\nduration = 0.5\n[force]\nkind = "sine"\n')
+    out = tmp_path / ("out" if command == "simulate" else "v.mp4")
+    _refused([command, path, "--out", str(out)], capsys, "force.t_on (1.0 s)", "never act")
+    assert not out.exists()
+
+
+def test_a_run_shorter_than_one_logged_sample_is_refused(tmp_path, capsys, nothing_runs):
+    path = _scenario(tmp_path, "[timing]\nduration = 1e-9\n")
+    out = tmp_path / "out"
+    expect = ("timing.duration (1e-09 s)", "shorter than one logged sample")
+    _refused(["simulate", path, "--out", str(out)], capsys, *expect)
+    assert not out.exists()

@@ -563,7 +563,7 @@ def test_a_shorter_duration_and_gains_replace_the_files(tmp_path):
     """--duration below the file's settle_time drops it (a video has no metric window);
     --gains values win over the file's."""
     scenario = tmp_path / "moving.toml"
-    scenario.write_text(_toml(DOC))
+    scenario.write_text(_toml(dict(DOC, force=dict(DOC["force"], t_on=0.02))))
     gains = {"control": {"K_rcm": [1.0, 2.0, 3.0]}}
     sc = render.load_render_scenario(scenario, duration=0.05, gains=gains)
     assert sc.duration == pytest.approx(0.05) and sc.n_steps == 50
@@ -572,6 +572,8 @@ def test_a_shorter_duration_and_gains_replace_the_files(tmp_path):
     assert float(sc.settle_time) == schema.field("timing.settle_time").default
     with pytest.raises(InputError, match="timing.duration"):
         render.load_render_scenario(scenario, duration=0.0333)  # not a multiple of log_every
+    with pytest.raises(InputError, match=r"--duration 0.01 s: .*force.t_on \(0.02 s\)"):
+        render.load_render_scenario(scenario, duration=0.01)  # ends before the force starts
 
 
 def test_the_demo_renders_the_contact_window(run, tmp_path):

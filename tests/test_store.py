@@ -122,7 +122,7 @@ def _snapshot(out: Path) -> dict:
     return {
         str(p.relative_to(out)): p.read_bytes()
         for p in sorted(out.rglob("*"))
-        if p.is_file() and p.name != ".lock"
+        if p.is_file() and not p.name.startswith(".lock")
     }
 
 

@@ -189,12 +189,49 @@ def _cmd_render(args) -> int:
     return 0
 
 
+def _join_group(args, asked_by_file: str | None = None) -> int:
+    """Join the process group the arguments, the environment or `asked_by_file` (a key that
+    asks for one) name, before anything starts JAX (`rcm_jax.apps.cluster`); the number of
+    processes (1 without a group)."""
+    from rcm_jax.apps import cluster
+
+    given = dict(coordinator=args.coordinator, num_processes=args.num_processes)
+    given["process_id"] = args.process_id
+    if not cluster.requested(args.distributed or asked_by_file is not None, **given):
+        return 1
+    what = "--distributed" if asked_by_file is None or args.distributed else asked_by_file
+    return cluster.join(what=what, **given)[1]
+
+
+def _asks_for_group(path: str) -> str | None:
+    """ "FILE: sweep.distributed = true" if the sweep file says so (read as plain TOML, before
+    JAX starts; a file that does not parse is left to `load_sweep` to explain), else None."""
+    import tomllib
+
+    from rcm_jax.loop.inputs import read_text
+
+    try:  # read_text refuses what is not a regular, small UTF-8 file (a FIFO, /dev/zero)
+        doc = tomllib.loads(read_text(path))
+    except (OSError, ValueError, RecursionError):
+        return None
+    table = doc.get("sweep")
+    if isinstance(table, dict) and table.get("distributed") is True:
+        return f"{path}: sweep.distributed = true"
+    return None
+
+
 def _cmd_sweep(args) -> int:
+    count = _join_group(args, _asks_for_group(args.file))
     from rcm_jax.apps.sweep import load_sweep, run_sweep
 
     sweep = load_sweep(args.file, gains=args.gains, limits=_limits(args))
     result = run_sweep(sweep, out=args.out, chunk=args.chunk, max_chunks=args.max_chunks)
-    if not result["complete"]:
+    if count > 1:  # each process answers for its own chunks; the last one draws the figures
+        if not result["share_done"]:
+            return 1
+        if not result["wrote_arrays"]:
+            return 0
+    elif not result["complete"]:
         return 1
     if not args.no_plot:
         from rcm_jax.apps.plots.sweep import plot_store
@@ -231,19 +268,19 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_tune(args) -> int:
-    import dataclasses
+    import contextlib
     import time
+
+    import jax
 
     from rcm_jax.apps.files import check_output_dir, store_lock
     from rcm_jax.apps.tuning import load_tune_config, random_search, run_tuning, write_report
-    from rcm_jax.loop.inputs import InputError
 
+    count = _join_group(args)
     cfg = load_tune_config(args.file, limits=_limits(args))
-    weights = dataclasses.asdict(cfg.weights)
-    if not any(v for k, v in weights.items() if k != "worst_fraction"):
-        raise InputError(f"{args.file} [loss]: every weight is 0; the loss would weigh nothing")
     out = check_output_dir(args.out)
-    with store_lock(out, "tuning folder"):
+    primary = jax.process_index() == 0  # in a group: process 0 writes, all compute
+    with store_lock(out, "tuning folder") if primary else contextlib.nullcontext():
         result = run_tuning(cfg, checkpoint=out / "checkpoint.npz")
         if not result["finished"]:
             print("tune: stopped before the end; run again to resume")
@@ -252,7 +289,10 @@ def _cmd_tune(args) -> int:
         best, _ = random_search(
             cfg, result["steps_done"], result["train"], result["loss"], cfg.seed
         )
-        write_report(cfg, result, out, time.perf_counter() - t0, best)
+        if primary:
+            write_report(cfg, result, out, time.perf_counter() - t0, best)
+        elif count > 1:
+            print(f"tune: process {jax.process_index()} of {count} done; process 0 writes {out}")
     return 0
 
 
@@ -492,6 +532,18 @@ def _parser() -> _Parser:
     p.add_argument("--trocar", type=_number(float), nargs=3, default=(0.5, 0.5, 0.0), metavar="X")
 
     command("consistent", "report inertia consistency and the equivalent set")
+
+    for name in ("tune", "sweep"):  # several processes (rcm_jax.apps.cluster)
+        p = sub.choices[name]
+        p.add_argument(
+            "--distributed",
+            action="store_true",
+            help="join a process group (the settings below, their RCM_JAX_* variables, or a "
+            "cluster JAX detects: SLURM, Open MPI)",
+        )
+        p.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
+        p.add_argument("--num-processes", metavar="N", help="processes in the group")
+        p.add_argument("--process-id", metavar="I", help="this process's index, 0 ... N-1")
 
     d = DEFAULT_LIMITS
     for name in ("simulate", "render", "tune", "sweep"):  # the size limits, after their own options

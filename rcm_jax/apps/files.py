@@ -150,6 +150,43 @@ def store_lock(folder: str | Path, what: str = "result folder"):
         yield path
 
 
+@contextlib.contextmanager
+def shared_lock(folder: str | Path, what: str = "result folder", first: bool = False):
+    """Hold a shared lock on `folder`/.lock-workers for the block: every process of one run
+    (one, or a group of several, `rcm_jax.apps.cluster`) holds it while it computes.
+
+    With `first` (process 0, which holds `store_lock` already) the lock is taken exclusively
+    once, to make sure that no process of an earlier run is still at work in `folder` (its
+    process 0 may have died and left it running; `StoreBusyError` says so), then shared. The
+    others take it after process 0 has, and never exclusively."""
+    import fcntl
+
+    path = Path(folder) / ".lock-workers"
+    with open(path, "a+") as fh:
+        if first:
+            try:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise StoreBusyError(
+                    f"{folder}: a process of an earlier run is still at work in this {what} "
+                    "(a member of a process group whose process 0 has ended); wait for it to "
+                    "finish, or stop it"
+                ) from None
+        fcntl.flock(fh.fileno(), fcntl.LOCK_SH)
+        yield path
+
+
+@contextlib.contextmanager
+def brief_lock(folder: str | Path):
+    """Hold `folder`/.lock-table exclusively for the block, waiting for it: the processes of one
+    run take turns at the files they share (a sweep's members.csv, meta.json, arrays.npz)."""
+    import fcntl
+
+    with open(Path(folder) / ".lock-table", "a+") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        yield
+
+
 def digest_arrays(arrays: dict, extra: bytes = b"") -> str:
     """sha256 (hex) of `extra` and the named arrays (names, dtypes, shapes and bytes, in name
     order): equal for equal content, whatever the file's compression."""

@@ -149,7 +149,12 @@ def load_render_scenario(
         if isinstance(settle, int | float) and settle >= duration:
             del timing["settle_time"]
         doc = {**doc, "timing": timing}
-    return make_scenario(doc, source=str(path), limits=limits)
+    try:
+        return make_scenario(doc, source=str(path), limits=limits)
+    except InputError as err:  # the shortened run's end is --duration's
+        if duration is not None and "force.t_on" in str(err) and "never act" in str(err):
+            raise InputError(f"--duration {duration:g} s: {err}") from None
+        raise
 
 
 def write_video(

@@ -284,6 +284,18 @@ def _cross_checks(cfg: dict, source: str):
     n = timing["duration"] / dt
     if abs(n - round(n)) > 1e-6 * max(1.0, n):
         raise InputError(f"{source}: timing.duration must be a multiple of timing.dt")
+    if round(n) < timing["log_every"]:
+        raise InputError(
+            f"{source}: timing.duration ({timing['duration']} s) is shorter than one logged "
+            f"sample (timing.log_every * timing.dt = {timing['log_every'] * dt:g} s)"
+        )
+    force = cfg["force"]
+    if force["kind"] != "none" and force["t_on"] >= timing["duration"]:
+        raise InputError(
+            f"{source}: force.t_on ({force['t_on']} s) lies at or after the end of the run "
+            f"(timing.duration = {timing['duration']} s): the {force['kind']} force would never "
+            'act; start it earlier, or set force.kind = "none"'
+        )
     if round(n) % timing["log_every"]:
         raise InputError(
             f"{source}: timing.log_every ({timing['log_every']}) must divide the number of "

@@ -27,8 +27,13 @@ def thesis_members(
     sc = make_scenario(
         {
             "task": {"q0": list(Q_CONV)},
-            "force": {"kind": "sine", "amplitude": 1.0, "frequency": 0.25, "t_on": 0.1},
-            # metrics from 0.1 s; a shorter run (a smoke test) keeps its second half
+            "force": {
+                "kind": "sine",
+                "amplitude": 1.0,
+                "frequency": 0.25,
+                "t_on": min(0.1, duration / 2),
+            },
+            # force and metrics from 0.1 s; a shorter run (a smoke test) keeps its second half
             "timing": {
                 "duration": duration,
                 "log_every": log_every,

@@ -12,7 +12,7 @@ A sweep file names a base scenario and the scenario fields to vary:
     memory_mb = 1024              # budget for one chunk's device arrays, sets the default chunk
     traces = ["f_ext", "f_hat"]   # per-member trajectory fields kept for plots (NPZ)
     trace_points = 200            # samples kept per trace (strided)
-    distributed = false           # multi-host: call jax.distributed.initialize() first
+    distributed = false           # join a process group first (rcm_jax.apps.cluster)
 
     [scenario]                    # the base scenario: the sections of a scenario file
     timing = { duration = 12.0 }
@@ -32,7 +32,8 @@ A sweep file names a base scenario and the scenario fields to vary:
     overlay = "first_order_error" # analytic K0/(s+K0) prediction: first_order_error | _lag
 
 Execution: members run in chunks, each one compiled batched rollout (plus metrics) whose batch
-axis is sharded over all local devices (`jax.sharding`); the last chunk is padded, so every chunk
+axis is sharded over the process's local devices (`jax.sharding`; several processes take
+turns at the chunks, `rcm_jax.apps.sweep.runner`); the last chunk is padded, so every chunk
 reuses one compiled program. Results depend neither on the chunk size nor on the device count:
 each member's seeds derive from its index alone.
 

@@ -43,23 +43,10 @@ def trace_indices(sweep: Sweep) -> np.ndarray:
 
 
 def shard(batch, sharding):
-    """Place a host batch along the device mesh's batch axis. Built shard by shard from the
-    host copy, which every process holds (members are deterministic), so the same code serves
-    one process and a multi-host run."""
+    """Place a host batch along the local device mesh's batch axis, shard by shard."""
     return jax.tree_util.tree_map(
         lambda x: jax.make_array_from_callback(x.shape, sharding, lambda i, x=x: x[i]), batch
     )
-
-
-def gather(tree):
-    """Every leaf as one NumPy array on the host (all processes' shards in a multi-host run)."""
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        return jax.tree_util.tree_map(
-            np.asarray, multihost_utils.process_allgather(tree, tiled=True)
-        )
-    return jax.tree_util.tree_map(np.asarray, tree)
 
 
 class ChunkInputs(NamedTuple):
@@ -75,13 +62,14 @@ class ChunkInputs(NamedTuple):
 
 
 def chunk_inputs(sweep: Sweep, size: int, n_devices: int) -> ChunkInputs:
-    """The shared inputs of chunks of `size` members over `n_devices` devices (a 1-D mesh
-    "batch" of the first `n_devices`)."""
+    """The shared inputs of chunks of `size` members over `n_devices` of this process's devices
+    (a 1-D mesh "batch" of the first `n_devices`; in a group each process runs its own chunks,
+    `rcm_jax.apps.sweep.runner`)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     nominal = lwr4plus()
     arm = simulated_arm(nominal, sweep.base["sim"]["backend"], caller="sweep")
-    mesh = Mesh(np.array(jax.devices()[:n_devices]), ("batch",))
+    mesh = Mesh(np.array(jax.local_devices()[:n_devices]), ("batch",))
     return ChunkInputs(
         nominal=nominal,
         true=arm.true,
@@ -103,7 +91,9 @@ def run_chunk(inputs: ChunkInputs, members: list[Scenario]):
         batch = shard(batch, inputs.sharding)
     arms = (inputs.nominal, inputs.true, inputs.mjx_base)
     limits = (inputs.nominal.q_min, inputs.nominal.q_max)
-    m, kept = gather(chunk_jit(*arms, batch, inputs.trace_idx, inputs.traces, *limits))
+    m, kept = jax.tree_util.tree_map(
+        np.asarray, chunk_jit(*arms, batch, inputs.trace_idx, inputs.traces, *limits)
+    )
     m = jax.tree_util.tree_map(lambda x: x[:k], m)
     return m, {name: v[:k] for name, v in kept.items()}
 

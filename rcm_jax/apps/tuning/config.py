@@ -140,6 +140,8 @@ def load_tune_config(
         weights = LossWeights(**loss_doc)
     except ValueError as err:
         raise InputError(f"{source}: {err}") from None
+    if not any(getattr(weights, n) for n in names - {"worst_fraction"}):
+        raise InputError(f"{source} [loss]: every weight is 0; the loss would weigh nothing")
     for k in sset["kinds"]:
         if k not in _KINDS:
             raise InputError(f"{source}: set.kinds: unknown {k!r}; expected from {list(_KINDS)}")

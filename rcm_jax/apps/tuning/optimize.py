@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rcm_jax.apps import provenance
+from rcm_jax.apps import cluster, provenance
 from rcm_jax.apps.files import DamagedFileError, load_checked_npz, save_checked_npz, set_aside
 from rcm_jax.apps.runtime import RunInterruptedError
 from rcm_jax.apps.tuning.config import TuneConfig, scenario_set
@@ -148,20 +148,35 @@ def run_tuning(
     `rcm_jax.apps.runtime.RunInterruptedError` naming the step kept.
     Returns dict(theta, best_theta, history, skipped, steps_done, finished, wall_s, and the
     train and val batches with their `loss`).
+
+    Over several devices or processes (`rcm_jax.apps.cluster`) the training and validation
+    members are sharded over all of them and every process takes the same steps on the union
+    (the loss and the gradient are their means); process 0 alone writes the checkpoint. The
+    returned gains are then host arrays and `val` the unsharded batch.
     """
-    train = scenario_set(cfg, cfg.set["n_train"], cfg.seed * 2)
-    val = scenario_set(cfg, cfg.set["n_val"], cfg.seed * 2 + 1)
+    train_host = scenario_set(cfg, cfg.set["n_train"], cfg.seed * 2)
+    val_host = scenario_set(cfg, cfg.set["n_val"], cfg.seed * 2 + 1)
+    # over several devices or processes: one program over the union of the members
+    train = cluster.global_batch(train_host, "set.n_train")
+    val = cluster.global_batch(val_host, "set.n_val")
     value_and_grad, evaluate, loss = compiled_loss(cfg, train)
     opt = optimizer(cfg)
-    state = initial_state(cfg, train)
+    state = initial_state(cfg, train_host)
     ckpt = Path(checkpoint) if checkpoint else None
+    writer = jax.process_index() == 0  # in a group, process 0 repairs and writes the checkpoint
     saved = None
-    if ckpt and ckpt.exists():
-        try:
-            state = saved = load_checkpoint(ckpt, state)
-            log(f"resuming from {ckpt} at step {state['step']}")
-        except DamagedFileError as err:
-            set_aside(ckpt, str(err), then="tuning starts again from step 0", log=log)
+    for turn in (True, False):  # process 0 first, then the others read what it left
+        if turn == writer and ckpt and ckpt.exists():
+            try:
+                state = saved = load_checkpoint(ckpt, state)
+                log(f"resuming from {ckpt} at step {state['step']}")
+            except DamagedFileError as err:
+                if not writer:
+                    raise ValueError(f"{ckpt}: {err} (after process 0 read it)") from None
+                set_aside(ckpt, str(err), then="tuning starts again from step 0", log=log)
+        cluster.wait_for_all(f"checkpoint read {turn}")
+    for key in ("theta", "best_theta", "opt"):
+        state[key] = cluster.replicated(state[key])
     t_start = time.perf_counter() - state["wall_s"]
     if state["step"] == 0:
         v0, _ = evaluate(state["theta"], train)
@@ -192,8 +207,9 @@ def run_tuning(
                     state["bad_evals"] += 1
             state["history"].append(row)
             state["wall_s"] = time.perf_counter() - t_start
-            if ckpt:
+            if ckpt and writer:
                 save_checkpoint(ckpt, state)
+            if ckpt:
                 kept = step
             bar = "#" * int(30 * step / cfg.steps)
             log(
@@ -209,12 +225,18 @@ def run_tuning(
             else "no step was kept"
         )
         raise RunInterruptedError(f"tune: interrupted; {where}") from None
+    sharded = train is not train_host  # the gains as host arrays, the report's val unsharded
+    gains = {k: state[k] for k in ("theta", "best_theta")}
+    if sharded:
+        gains = jax.tree_util.tree_map(np.asarray, gains)
     return dict(
-        {k: state[k] for k in ("theta", "best_theta", "history", "wall_s")},
+        gains,
+        history=state["history"],
+        wall_s=state["wall_s"],
         skipped=skipped_updates(state["opt"]),
         steps_done=state["step"],
         finished=state["step"] >= cfg.steps or state["bad_evals"] >= cfg.patience,
         train=train,
-        val=val,
+        val=val_host if sharded else val,
         loss=loss,
     )

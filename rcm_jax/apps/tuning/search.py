@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rcm_jax.apps import cluster
 from rcm_jax.apps.tuning.config import TuneConfig
 from rcm_jax.apps.tuning.loss import SEARCH_BOX, init, logit
 from rcm_jax.apps.tuning.optimize import compiled_loss
@@ -23,7 +24,7 @@ def random_search(cfg: TuneConfig, n_candidates: int, train, loss=None, seed: in
             lo, hi = SEARCH_BOX[n]
             x = np.exp(rng.uniform(np.log(lo), np.log(hi), np.shape(v)))
             theta[n] = jnp.asarray(logit(x) if n == "K_0" else np.log(x), v.dtype)
-        value, _ = evaluate(theta, train)
+        value, _ = evaluate(cluster.replicated(theta), train)  # train may be sharded
         if float(value) < best_v:
             best, best_v = theta, float(value)
     return best, best_v
