@@ -332,3 +332,15 @@ def test_group_settings_are_checked_first(tmp_path, flags, named, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and named in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_process_still_at_work_keeps_a_new_run_out(tmp_path):
+    """A member of an earlier group whose process 0 has ended still holds the workers' lock: a
+    new run's process 0 is refused, naming why; once it has ended, the new run may start."""
+    earlier = files.shared_lock(tmp_path, "sweep store")  # the earlier group's process 1
+    refused = pytest.raises(files.StoreBusyError, match="still at work")
+    with earlier, refused, files.shared_lock(tmp_path, "sweep store", first=True):
+        pass
+    # once it has ended, a new run's process 0 takes the lock, and its own group's others join
+    with files.shared_lock(tmp_path, "sweep store", first=True), files.shared_lock(tmp_path):
+        pass

@@ -200,7 +200,12 @@ def _join_group(args, asked_by_file: str | None = None) -> int:
     if not cluster.requested(args.distributed or asked_by_file is not None, **given):
         return 1
     what = "--distributed" if asked_by_file is None or args.distributed else asked_by_file
-    return cluster.join(what=what, **given)[1]
+    count = cluster.join(what=what, **given)[1]
+    if count > 1:  # its folder keys programs by their arguments' shapes, not their placement
+        from rcm_jax.loop import executables
+
+        executables.use(None)  # JAX's own cache still serves the group
+    return count
 
 
 def _asks_for_group(path: str) -> str | None:
