@@ -147,10 +147,18 @@ def broadcast(tree):
     return jax.tree_util.tree_map(np.asarray, got)
 
 
-def _mesh():
-    from jax.sharding import Mesh
+def _placed(tree, spec):
+    """`tree`'s leaves (host values, the same on every process) as arrays laid out by the
+    PartitionSpec `spec` over every device of the group, built shard by shard."""
+    from jax.sharding import Mesh, NamedSharding
 
-    return Mesh(np.array(jax.devices()), ("batch",))
+    sharding = NamedSharding(Mesh(np.array(jax.devices()), ("batch",)), spec)
+    return jax.tree_util.tree_map(
+        lambda x: jax.make_array_from_callback(
+            np.shape(x), sharding, lambda i, x=np.asarray(x): x[i]
+        ),
+        tree,
+    )
 
 
 def global_batch(batch, what: str):
@@ -167,15 +175,9 @@ def global_batch(batch, what: str):
             f"{what}: expected a multiple of the {n_dev} devices of the "
             f"{jax.process_count()} processes, got {n}"
         )
-    from jax.sharding import NamedSharding, PartitionSpec
+    from jax.sharding import PartitionSpec
 
-    sharding = NamedSharding(_mesh(), PartitionSpec("batch"))
-    return jax.tree_util.tree_map(
-        lambda x: jax.make_array_from_callback(
-            np.shape(x), sharding, lambda i, x=np.asarray(x): x[i]
-        ),
-        batch,
-    )
+    return _placed(batch, PartitionSpec("batch"))
 
 
 def replicated(tree):
@@ -183,12 +185,6 @@ def replicated(tree):
     `global_batch` takes beside it); `tree` unchanged on one device."""
     if jax.device_count() == 1:
         return tree
-    from jax.sharding import NamedSharding, PartitionSpec
+    from jax.sharding import PartitionSpec
 
-    sharding = NamedSharding(_mesh(), PartitionSpec())
-    return jax.tree_util.tree_map(
-        lambda x: jax.make_array_from_callback(
-            np.shape(x), sharding, lambda i, x=np.asarray(x): x[i]
-        ),
-        tree,
-    )
+    return _placed(tree, PartitionSpec())
