@@ -182,8 +182,8 @@ def test_control_step_evaluates_each_configuration_once(monkeypatch, backend, su
     """Tracing one control step calls the chain (`forward_kinematics`, under every pass) once
     for each configuration the step sees: the reference q_d (RCM law), the measurement (one
     momentum pass for the joint controller, the observer and the force estimate) and the
-    simulated arm at the step's start (external force, first physics substep, log row); each
-    further substep of the `model` backend adds its own (one trace of the substep scan). The
+    simulated arm at the step's start (external force, a single physics substep, log row);
+    several substeps of the `model` backend add their own (one trace of the substep scan). The
     `mjx` backend's substeps evaluate the chain in the world frame for the applied force (one
     more), besides MJX's own kinematics."""
     calls = []

@@ -708,13 +708,28 @@ def heldout_points(doc: dict) -> list[dict]:
 STABILITY_DAMPING = (0.0, 5.0, 20.0)  # N s/m: the envelope's range
 
 
+STABILITY_BATCH = 16  # members per linearisation: the study's calls share one program
+
+
+def _stability(scs: list):
+    """`rcm_jax.stability` of the scenarios `scs` in batches of STABILITY_BATCH members (the
+    last padded with its last member), so that every linearisation of the study runs one
+    compiled program whatever its number of members."""
+    import jax
+
+    from rcm_jax.loop.stability import stability
+
+    n, size = len(scs), STABILITY_BATCH
+    padded = scs + [scs[-1]] * (-n % size)
+    parts = [stability(sim.stack(padded[i : i + size])) for i in range(0, len(padded), size)]
+    return jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:n], *parts)
+
+
 def recommended_stability(doc: dict) -> dict:
     """The recommended loop linearised (`rcm_jax.stability`, float64) at every ENVELOPE_STIFFNESS
     x STABILITY_DAMPING, at its own `bandwidth` and at twice it (the integral kept at the same
     fraction): {(stiffness, damping, factor): (spectral radius, dominant frequency Hz)}."""
     import jax
-
-    from rcm_jax.loop.stability import stability
 
     g = float(doc["reaction"]["bandwidth"])
     ratio = float(doc["reaction"].get("integral", 0.0)) / g
@@ -725,7 +740,7 @@ def recommended_stability(doc: dict) -> dict:
             over = {"contact": {"stiffness": k, "damping": d}}
             over["reaction"] = {"bandwidth": g * factor, "integral": g * factor * ratio}
             scs.append(make_scenario(_merge(doc, over), dtype=np.float64, source="stability"))
-        lin = stability(sim.stack(scs))
+        lin = _stability(scs)
     rho, hz = np.asarray(lin.spectral_radius), np.asarray(lin.frequency_hz)
     return {key: (float(rho[i]), float(hz[i])) for i, key in enumerate(keys)}
 
@@ -776,7 +791,6 @@ def draw_points(doc: dict) -> dict:
     import jax
 
     from rcm_jax.apps import force_draws
-    from rcm_jax.loop.stability import stability
 
     docs = force_draws.draw_documents(doc, NOISE)
     out = {
@@ -800,7 +814,7 @@ def draw_points(doc: dict) -> dict:
     with jax.enable_x64(True):
         still = [_merge(d, {"sensing": {"noise_std": 0.0}}) for d in docs]
         scs = [make_scenario(d, dtype=np.float64, source="draw") for d in still]
-        out["stable"] = np.asarray(stability(sim.stack(scs)).spectral_radius)
+        out["stable"] = _stability(scs).spectral_radius
     return out
 
 

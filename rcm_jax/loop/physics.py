@@ -60,8 +60,9 @@ def physics_model(models: Models, sc: Scenario, q, qd, tau, f_world, p_local, ki
     """Semi-implicit Euler substeps with rcm_jax's forward dynamics (the `model` backend).
 
     Args: q (7,) rad, qd (7,) rad/s, tau (7,) N*m, f_world (3,) N at `p_local` (3,) m of DH
-    frame 7; kin: the kinematics pass of `models.true` at q (the first substep reads it, the
-    others compute their own pass of the same implementation).
+    frame 7; kin: the kinematics pass of `models.true` at q, which a single substep reads;
+    several substeps each compute their own pass in one scan body (the first one written beside
+    the scan made the batch-last program's compile several times slower).
     The unmodelled friction is integrated linearly-implicitly, `(B + h D) qdd = rhs` with D its
     damping: smoothed Coulomb friction on a wrist joint (B ~ 1e-3 kg*m^2) is far too stiff for an
     explicit step, whose linearisation (and so a gradient through it) then explodes.
@@ -86,11 +87,9 @@ def physics_model(models: Models, sc: Scenario, q, qd, tau, f_world, p_local, ki
         qd = qd + h * qdd
         return q + h * qd, qd
 
-    q, qd = sub(q, qd, kin)
-    if sc.n_substeps > 1:
-        (q, qd), _ = jax.lax.scan(
-            lambda c, _: (sub(*c), None), (q, qd), None, length=sc.n_substeps - 1
-        )
+    if sc.n_substeps == 1:
+        return sub(q, qd, kin)
+    (q, qd), _ = jax.lax.scan(lambda c, _: (sub(*c), None), (q, qd), None, length=sc.n_substeps)
     return q, qd
 
 

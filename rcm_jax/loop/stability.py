@@ -215,11 +215,21 @@ def linearise(inputs, sc: Scenario, settle_steps: int, newton: int = 3):
     settled, _ = jax.lax.scan(period, init_state(models, still), None, length=settle_steps)
     settled = settled._replace(x_comp=jnp.zeros_like(settled.x_comp))
     step = transition(inputs, sc, settled)
-    x = state_vector(settled)
-    eye = jnp.eye(x.size, dtype=x.dtype)
-    for _ in range(newton):
-        x = x + jnp.linalg.lstsq(jax.jacfwd(step)(x) - eye, x - step(x))[0]
-    return _with(settled, x), jax.jacfwd(step)(x), step(x) - x
+    x0 = state_vector(settled)
+    eye = jnp.eye(x0.size, dtype=x0.dtype)
+    # J and F(x) from one forward-mode pass, in a loop: the program holds one copy of the
+    # period's derivative, not newton + 1 unrolled ones (its compile time is mostly theirs)
+    linear = jax.jacfwd(lambda x: (step(x), step(x)), has_aux=True)
+
+    def newton_step(_, carry):
+        x = carry[0]
+        jac, fx = linear(x)
+        return x + jnp.linalg.lstsq(jac - eye, x - fx)[0], x, jac, fx - x
+
+    # newton + 1 passes: the last one's J and residual are at the state the newton steps reached
+    carry = (x0, x0, jnp.zeros_like(eye), x0)
+    _, x, jac, res = jax.lax.fori_loop(0, newton + 1, newton_step, carry)
+    return _with(settled, x), jac, res
 
 
 _linearise_batch = jax.jit(jax.vmap(linearise, in_axes=(None, 0, None)), static_argnums=(2,))

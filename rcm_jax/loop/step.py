@@ -15,7 +15,7 @@ The step runs on either implementation of the kernels (`impl`, as MJX's function
 layout `rcm_jax.loop.sim.use_fast_path` chooses). Each configuration's kinematics is computed
 once per step: the reference chain q_d (read by the RCM law), the measurement q_meas (one
 momentum pass, `momentum_and_derivative`, which the joint controller, the observer and the force
-estimate share) and the simulated arm at the step's start (the external force, the first physics
+estimate share) and the simulated arm at the step's start (the external force, a single physics
 substep). The logged row is computed under a conditional, only in the steps that log it, from
 the few values of `RowInputs`.
 
