@@ -8,7 +8,9 @@ Rules (`scan_chunks`, `read_meta`, `rebuilt_meta`): a chunk is trusted on its ow
 meta.json's word; a damaged chunk (truncated, empty, edited, misplaced) is named, set aside in
 `chunks/damaged/` and recomputed; a sound chunk of another sweep file or other code refuses the
 store; a damaged meta.json is set aside and meta.json is rebuilt from the chunks, whose progress
-it always recounts. `rcm_jax.apps.files.store_lock` keeps a second process out.
+it always recounts. `rcm_jax.apps.files.store_lock` keeps a second process out. Over 400 lines
+because these rules are one contract: what a chunk must hold, how it is judged, repaired and
+recounted, read together.
 """
 
 from __future__ import annotations
