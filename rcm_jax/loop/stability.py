@@ -217,9 +217,14 @@ def linearise(inputs, sc: Scenario, settle_steps: int, newton: int = 3):
     step = transition(inputs, sc, settled)
     x0 = state_vector(settled)
     eye = jnp.eye(x0.size, dtype=x0.dtype)
+
     # J and F(x) from one forward-mode pass, in a loop: the program holds one copy of the
     # period's derivative, not newton + 1 unrolled ones (its compile time is mostly theirs)
-    linear = jax.jacfwd(lambda x: (step(x), step(x)), has_aux=True)
+    def value_twice(x):  # the period once: its value is both the output and the aux
+        y = step(x)
+        return y, y
+
+    linear = jax.jacfwd(value_twice, has_aux=True)
 
     def newton_step(_, carry):
         x = carry[0]
