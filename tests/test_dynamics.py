@@ -172,7 +172,9 @@ def test_forward_dynamics_derivatives_match_pinocchio_aba_derivatives(params, st
         return rcm_jax.forward_dynamics(params, a, b, c)
 
     jf = jax.jit(jax.vmap(jax.jacfwd(fd, argnums=(0, 1, 2))))
-    jr = jax.jit(jax.vmap(jax.jacrev(fd, argnums=(0, 1, 2))))
+    # reverse mode eagerly: jitted, its program took ~50 s to compile on the 2-core CPU
+    # (results/bench/test_suite_cpu.md), its eager evaluation ~12 s
+    jr = jax.vmap(jax.jacrev(fd, argnums=(0, 1, 2)))
     n = 6
     ours_f = [np.asarray(x) for x in jf(q[:n], qd[:n], tau[:n])]
     ours_r = [np.asarray(x) for x in jr(q[:n], qd[:n], tau[:n])]
