@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from rcm_jax.apps.bench.kernels import SINGLE_LOOPS
 from rcm_jax.core import dynamics as dyn
 from rcm_jax.core import kinematics as kin_
 from rcm_jax.core import observer as obs
@@ -186,9 +187,7 @@ def test_grad_of_the_link_frame_rnea_matches_central_differences(params, states)
     x = jnp.concatenate([q, qd])
     # without multi-output fusion (on in this suite's process, conftest): with it, XLA took more
     # than 2 minutes to compile this gradient (the same for `rnea` on a `chain`), 1.7 s without
-    # eagerly: the same derivative rules; jitted, this gradient's program took ~55 s to compile on
-    # the 2-core CPU (results/bench/test_suite_cpu.md), its eager evaluation ~3 s
-    grad = np.asarray(jax.grad(scalar)(x))
+    grad = np.asarray(jax.jit(jax.grad(scalar), compiler_options=SINGLE_LOOPS)(x))
     h = 1e-6
     fd = np.asarray(
         jax.jit(jax.vmap(lambda e: (scalar(x + e) - scalar(x - e)) / (2 * h)))(h * jnp.eye(14))

@@ -708,13 +708,14 @@ def heldout_points(doc: dict) -> list[dict]:
 STABILITY_DAMPING = (0.0, 5.0, 20.0)  # N s/m: the envelope's range
 
 
-STABILITY_BATCH = 16  # members per linearisation: the study's calls share one program
+STABILITY_BATCH = 16  # members per linearisation: one program per loop, whatever its count
 
 
 def _stability(scs: list):
     """`rcm_jax.stability` of the scenarios `scs` in batches of STABILITY_BATCH members (the
-    last padded with its last member), so that every linearisation of the study runs one
-    compiled program whatever its number of members."""
+    last padded with its last member), so that a loop's linearisations run one compiled
+    program whatever their number of members (the recommended table and the draws are two
+    loops: their velocity estimates differ)."""
     import jax
 
     from rcm_jax.loop.stability import stability
