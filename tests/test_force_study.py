@@ -10,8 +10,9 @@
   float32 (as the CLI runs): the module's constants made small (1.2 s runs: the metric "1 s after
   onset" needs samples after T_ON + 1 s), one row plus the tuned row, the stability scan at 7
   points of one row's structure (so that it reuses the row's compiled 7-member program: two
-  compiles in all, the family's and the noisy family's), and `mjx_check` replaced by a stub (its
-  MJX compile and its 2 s runs alone would take minutes on this CPU).
+  compiles in all, the family's and the noisy family's), 16 random draws of the envelope (one
+  linearised batch), and `mjx_check` replaced by a stub (its MJX compile and its 2 s runs alone
+  would take minutes on this CPU).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 import pytest
 
 import rcm_jax
-from rcm_jax.apps import cli, runtime
+from rcm_jax.apps import cli, force_draws, runtime
 from rcm_jax.apps import force_study as fs
 from rcm_jax.loop import sim
 
@@ -460,6 +461,10 @@ def small_study():
         mp.setattr(fs, name, value)
     stub = _MjxStub()
     mp.setattr(fs, "mjx_check", stub)
+    # 16 draws of the envelope, not 48: one batch of the linearisation (STABILITY_BATCH), and a
+    # third of the draws' rollouts (the study's 48 took ~25 s more of the suite on 2 cores)
+    draw = force_draws.draw_documents
+    mp.setattr(force_draws, "draw_documents", lambda doc, noise: draw(doc, noise, n=16))
     yield stub
     mp.undo()
 

@@ -87,10 +87,14 @@ def _fd_scenario(q0, contact=False, duration=HORIZON, extra=None, **control):
 
 @functools.cache
 def _x64_loss():
-    """(value_and_grad, evaluate) of the default loss, jitted once for every x64 test."""
+    """(value_and_grad, evaluate) of the default loss, jitted once for every x64 test. The
+    finite differences evaluate the loss through the value_and_grad program too (as the MJX
+    check below does): a forward program of its own measured 7 s to compile alone, its 84
+    evaluations through value_and_grad ~3 s."""
     batch = sim.tile(_fd_scenario(Q_CONV), 1)
     loss = tune.make_loss(lwr4plus(), tune.LossWeights(), batch)
-    return jax.jit(jax.value_and_grad(loss, has_aux=True)), jax.jit(loss)
+    value_and_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    return value_and_grad, lambda theta, b: value_and_grad(theta, b)[0]
 
 
 def _fd_gradient(evaluate, theta, batch, h=1e-5):

@@ -63,22 +63,24 @@ def _entries(folder: Path) -> set[str]:
     return {p.name for p in folder.rglob("*") if p.is_file()} if folder.exists() else set()
 
 
-@pytest.mark.parametrize("switch", [None, "flag", "env"])
+@pytest.mark.parametrize("switch", [None, "off"])
 def test_a_second_simulate_reads_the_programs_the_first_compiled(tmp_path, switch):
+    """switch None: the cache on (the default); "off": the first run with the flag
+    `--no-cache`, the second with `RCM_JAX_NO_CACHE=1` (each switch alone must leave the cache
+    folder empty, and the second run compiles as much as the first)."""
     scenario = tmp_path / "tiny.toml"
     scenario.write_text(TINY)
     cache = tmp_path / "cache"
     base = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COMPILATION", "RCM_JAX"))}
     env = {**base, "RCM_JAX_CACHE_DIR": str(cache), "JAX_PLATFORMS": "cpu", "JAX_LOG_COMPILES": "1"}
     argv = [sys.executable, "-m", "rcm_jax"]
-    if switch == "flag":
-        argv.append("--no-cache")
-    if switch == "env":
-        env["RCM_JAX_NO_CACHE"] = "1"
     runs = []
     for k in range(2):
-        cmd = [*argv, "simulate", str(scenario), "--out", str(tmp_path / f"out{k}")]
-        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        flag, k_env = (["--no-cache"], {}) if k == 0 else ([], {"RCM_JAX_NO_CACHE": "1"})
+        if switch is None:
+            flag, k_env = [], {}
+        cmd = [*argv, *flag, "simulate", str(scenario), "--out", str(tmp_path / f"out{k}")]
+        out = subprocess.run(cmd, env={**env, **k_env}, capture_output=True, text=True, timeout=600)
         assert out.returncode == 0, out.stderr[-2000:]
         runs.append((_entries(cache), out.stderr.count("Compiling ")))
     first, second = (np.load(tmp_path / f"out{k}" / "trajectory.npz") for k in range(2))
