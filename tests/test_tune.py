@@ -91,7 +91,12 @@ def _x64_loss():
     finite differences evaluate the loss through the value_and_grad program too (as the MJX
     check below does): a forward program of its own measured 7 s to compile alone, its 84
     evaluations through value_and_grad ~3 s."""
-    batch = sim.tile(_fd_scenario(Q_CONV), 1)
+    return _value_and_grad_and_evaluate(sim.tile(_fd_scenario(Q_CONV), 1))
+
+
+def _value_and_grad_and_evaluate(batch):
+    """(value_and_grad, evaluate) of the default loss of `batch`'s scenario, one jitted
+    value_and_grad program: `evaluate` returns its (value, aux) part."""
     loss = tune.make_loss(lwr4plus(), tune.LossWeights(), batch)
     value_and_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
     return value_and_grad, lambda theta, b: value_and_grad(theta, b)[0]
@@ -167,10 +172,7 @@ def _x64_mjx_loss():
     on a 2-core CPU, the reason the horizon is this short). The finite differences evaluate the
     loss through the value_and_grad program too: compiling a forward program for them measured
     16 s, their 56 evaluations through value_and_grad ~1.4 s."""
-    batch = sim.tile(_mjx_fd_scenario(Q_CONV), 1)
-    loss = tune.make_loss(lwr4plus(), tune.LossWeights(), batch)
-    value_and_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
-    return value_and_grad, lambda theta, b: value_and_grad(theta, b)[0]
+    return _value_and_grad_and_evaluate(sim.tile(_mjx_fd_scenario(Q_CONV), 1))
 
 
 def _mjx_fd_scenario(q0):

@@ -63,6 +63,9 @@ def _entries(folder: Path) -> set[str]:
     return {p.name for p in folder.rglob("*") if p.is_file()} if folder.exists() else set()
 
 
+OFF = {"RCM_JAX_NO_CACHE": "1"}
+
+
 @pytest.mark.parametrize("switch", [None, "off"])
 def test_a_second_simulate_reads_the_programs_the_first_compiled(tmp_path, switch):
     """switch None: the cache on (the default); "off": the first run with the flag
@@ -75,10 +78,8 @@ def test_a_second_simulate_reads_the_programs_the_first_compiled(tmp_path, switc
     env = {**base, "RCM_JAX_CACHE_DIR": str(cache), "JAX_PLATFORMS": "cpu", "JAX_LOG_COMPILES": "1"}
     argv = [sys.executable, "-m", "rcm_jax"]
     runs = []
-    for k in range(2):
-        flag, k_env = (["--no-cache"], {}) if k == 0 else ([], {"RCM_JAX_NO_CACHE": "1"})
-        if switch is None:
-            flag, k_env = [], {}
+    switches = [([], {})] * 2 if switch is None else [(["--no-cache"], {}), ([], OFF)]
+    for k, (flag, k_env) in enumerate(switches):
         cmd = [*argv, *flag, "simulate", str(scenario), "--out", str(tmp_path / f"out{k}")]
         out = subprocess.run(cmd, env={**env, **k_env}, capture_output=True, text=True, timeout=600)
         assert out.returncode == 0, out.stderr[-2000:]
