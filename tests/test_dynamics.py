@@ -199,7 +199,8 @@ def test_forward_dynamics_implicit_derivative_equals_the_explicit_one(params, st
     """Every input's derivative (the state, the torque, the force and its point, the implicit
     damping and every parameter; an inertia's by its symmetric part, the only physical
     directions) equals JAX's derivative of the written-out forward dynamics, in forward and
-    reverse mode, second order included; and a central difference along all inputs at once."""
+    reverse mode, second order included (along a random direction); and a central difference
+    along all inputs at once."""
     q, qd, _ = (np.asarray(x[3]) for x in states)
     rng = np.random.default_rng(9)
     tau, f = rng.uniform(-20, 20, 7), np.array([3.0, -2.0, 5.0])
@@ -215,7 +216,7 @@ def test_forward_dynamics_implicit_derivative_equals_the_explicit_one(params, st
     sym = lambda x: 0.5 * (x + np.swapaxes(x, -1, -2))  # noqa: E731
     names = ("q", "qd", "tau", "f", "point", "damping")
     for mode in (jax.jacfwd, jax.jacrev):
-        mine = mode(ours, argnums=argnums)(*args)
+        mine = jax.jit(mode(ours, argnums=argnums))(*args)  # 18 s op by op, 12 s jitted
         ref = mode(_explicit_forward_dynamics, argnums=argnums)(*args)
         # the parameters' cotangents come in the (7, ...) layout of jacfwd/jacrev: last axes
         mine_p, ref_p = mine[0], ref[0]
@@ -229,9 +230,15 @@ def test_forward_dynamics_implicit_derivative_equals_the_explicit_one(params, st
             np.testing.assert_allclose(a, sym(a), atol=1e-9 * np.abs(a).max())
         for name, a, b in zip(names, mine[1:], ref[1:], strict=True):
             assert_rel(a, b, 1e-10, f"{mode.__name__} d qdd / d {name}")
-    H = jax.hessian(lambda x: ours(args[0], x, *args[2:]) @ tau)(args[1])
-    H_ref = jax.hessian(lambda x: _explicit_forward_dynamics(args[0], x, *args[2:]) @ tau)(args[1])
-    assert_rel(H, H_ref, 1e-9, "second derivative in q")
+    # second order: the Hessian of qdd . tau in q along one direction (forward over reverse, as
+    # jax.hessian computes it column by column; the full 7 columns took 28 s op by op)
+    v = jnp.asarray(rng.normal(size=7))
+
+    def second(fd):
+        grad = jax.grad(lambda x: fd(args[0], x, *args[2:]) @ tau)
+        return jax.jvp(grad, (args[1],), (v,))[1]
+
+    assert_rel(second(ours), second(_explicit_forward_dynamics), 1e-9, "second derivative in q")
     # central difference along one direction of all state-like inputs together
     dirs = [jnp.asarray(rng.normal(size=np.shape(x))) for x in args[1:]]
     w = jnp.asarray(rng.normal(size=7))
