@@ -234,8 +234,8 @@ def test_forward_dynamics_implicit_derivative_equals_the_explicit_one(params, st
     # jax.hessian computes it column by column; the full 7 columns took 28 s op by op)
     v = jnp.asarray(rng.normal(size=7))
 
-    def second(fd):
-        grad = jax.grad(lambda x: fd(args[0], x, *args[2:]) @ tau)
+    def second(dynamics):
+        grad = jax.grad(lambda x: dynamics(args[0], x, *args[2:]) @ tau)
         return jax.jvp(grad, (args[1],), (v,))[1]
 
     assert_rel(second(ours), second(_explicit_forward_dynamics), 1e-9, "second derivative in q")
