@@ -113,7 +113,9 @@ SCENARIO = {
 }
 
 
-def _scenario(backend, reaction, split=True, dtype=None):
+def _scenario(backend, reaction, split=True, scale=None):
+    """scale: the arm's links all `scale` times the model's, the observer fitting that common
+    scale (`observer.fit_scale`); None: the exact arm, no fit."""
     from rcm_jax.apps.reproduce import converged_pose
 
     cfg = copy.deepcopy(SCENARIO)
@@ -121,6 +123,9 @@ def _scenario(backend, reaction, split=True, dtype=None):
     cfg["sim"] = {"backend": backend}
     cfg["observer"]["split"] = split
     cfg["reaction"] = {"mode": reaction, "K_react": 0.1}
+    if scale is not None:
+        cfg["observer"]["fit_scale"] = True
+        cfg["mismatch"] = {"mass_scale": [scale] * 7, "inertia_scale": [scale] * 7}
     return rcm_jax.make_scenario(cfg)
 
 
@@ -135,9 +140,9 @@ def _incision_error_max(tr, m=0):
     return float(np.max(np.linalg.norm(tr.trocar_true[m][w] - tr.p_rcm[m][w], axis=-1)))
 
 
-def _batch(backend, reaction, split):
+def _batch(backend, reaction, split, scale=None):
     """Two members: the tip pressing 2 N and 1 N."""
-    sc = _scenario(backend, reaction, split)
+    sc = _scenario(backend, reaction, split, scale)
     half = dataclasses.replace(sc.tip, offset=sc.tip.offset * 0.5)
     return jax.tree_util.tree_map(
         np.asarray, sim.simulate_batch(sim.stack([sc, sc.replace(tip=half)]))
@@ -167,3 +172,16 @@ def test_in_closed_loop_the_tip_and_incision_forces_are_estimated_and_held():
         w = mjx.t[m] >= 2.0
         assert _rms_rel(mjx.f_tip_hat[m], mjx.f_tip[m], w) < 0.05
         np.testing.assert_allclose(mjx.q[m], held.q[m], atol=1e-4)
+
+
+@pytest.mark.float32
+def test_the_scale_fit_reads_what_neither_force_explains():
+    """With `observer.fit_scale` and the arm 10 % heavier than its model, the split still gives
+    both forces within 5 % RMS: the fit reads the residual that the two forces leave (a tip
+    force's moment about the incision lies outside the single-point Jacobian's range; a fit
+    against that range reads it as a scale error and fails both bounds)."""
+    tr = _batch("model", "off", True, scale=1.1)
+    for m in range(2):
+        w = tr.t[m] >= 2.0
+        assert _rms_rel(tr.f_tip_hat[m], tr.f_tip[m], w) < 0.05
+        assert _rms_rel(tr.f_hat[m], tr.f_ext[m], w) < 0.05

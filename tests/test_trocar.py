@@ -106,6 +106,10 @@ def test_the_measure_is_the_restricted_smallest_singular_value(setting, rng, opt
         lam = jnp.asarray(0.3 + 0.2 * k)
         tool = tool_jacobians(kinematics(params, q))
         got = float(singularity_measure(params, ks.gains, tool, lam, target, options))
+        # the scalar pass (the batch-last rollout's log row): the same value, entry by entry
+        scalar = kinematics(params, q, "scalar")
+        got_scalar = float(singularity_measure(params, ks.gains, scalar, lam, target, options))
+        np.testing.assert_allclose(got_scalar, got, rtol=1e-9)
         if options.formulation == "trocar":
             _, J, _ = trocar.trocar_rows(params, tool, target)
             C, T = np.asarray(J[:2]), np.asarray(J[2:])

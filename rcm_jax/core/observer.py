@@ -21,6 +21,7 @@ from rcm_jax.core.dynamics import MomentumPass, crba, momentum_and_derivative
 from rcm_jax.core.kinematics import Pass, tool_jacobians
 from rcm_jax.core.params import ArmParams
 from rcm_jax.core.small import mm, spd_solve
+from rcm_jax.core.split import explained_torque
 
 
 class ObserverState(NamedTuple):
@@ -138,7 +139,9 @@ def force_at_rcm(kin: Pass, lam: ArrayLike, r: ArrayLike, wrench: bool = False) 
     return stack(solve(r))
 
 
-def scale_moments(kin: Pass, lam: ArrayLike, r, D, z) -> tuple[jax.Array, jax.Array]:
+def scale_moments(
+    kin: Pass, lam: ArrayLike, r, D, z, split: bool = False
+) -> tuple[jax.Array, jax.Array]:
     """(num, den), two () (N*m)^2: the moments whose ratio is the common scale error `beta` of
     the model in the residual r (7,) N*m.
 
@@ -153,9 +156,16 @@ def scale_moments(kin: Pass, lam: ArrayLike, r, D, z) -> tuple[jax.Array, jax.Ar
     least-squares fit per sample is pulled towards 1 by the shared noise. The force is then
     `force_at_rcm(r - beta D)`. What it cannot remove: a mismatch that is not a common scale
     (one link's mass, a centre of mass moved), and a true force whose joint torque lies along
-    D_perp's instrument."""
-    solve, torque, _ = _jacobian_rows(kin, lam, False)
-    tr, tD = torque(solve(r)), torque(solve(D))
+    D_perp's instrument.
+
+    split: the estimate is two forces (`rcm_jax.core.split`): what they explain is removed
+    instead (`explained_torque`), so that a tip force's moment, outside J_c^T's range, is not
+    read as a scale error."""
+    if split:
+        tr, tD = explained_torque(kin, lam, r), explained_torque(kin, lam, D)
+    else:
+        solve, torque, _ = _jacobian_rows(kin, lam, False)
+        tr, tD = torque(solve(r)), torque(solve(D))
     num = sum(z[j] * (r[j] - tr[j]) for j in range(7))
     den = sum(z[j] * (D[j] - tD[j]) for j in range(7))
     return num, den

@@ -23,6 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike, DTypeLike
 
+from rcm_jax.core.trocar import shaft_direction
+
 DEFAULT_AMPLITUDES = dict(
     constant_N=3.0,
     square_N=2.0,
@@ -346,10 +348,7 @@ def nominal_tip(trocar: ArrayLike, lambda_d: ArrayLike, L: ArrayLike, gamma, psi
     """(3,) m: the tip P7 where the RCM task puts it, `trocar - (1 - lambda_d) L dir(gamma, psi)`
     (`rcm_jax.core.rcm.p6_target` puts P6 at `trocar + lambda_d L dir`), in the frame of trocar
     (gamma the elevation and psi the azimuth about that frame's z, rad)."""
-    direction = jnp.stack(
-        [jnp.cos(gamma) * jnp.cos(psi), jnp.cos(gamma) * jnp.sin(psi), jnp.sin(gamma)]
-    )
-    return trocar - (1.0 - lambda_d) * L * direction
+    return trocar - (1.0 - lambda_d) * L * shaft_direction(gamma, psi)
 
 
 def tip_force(

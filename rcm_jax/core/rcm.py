@@ -94,10 +94,7 @@ def p6_target(
     p_trocar: (3,) m; lambda_d: () fraction; tool_offset: () m, L = |P7 - P6|;
     gamma: () rad; psi: () rad. Returns (3,) m in the frame of p_trocar.
     """
-    direction = jnp.stack(
-        [jnp.cos(gamma) * jnp.cos(psi), jnp.cos(gamma) * jnp.sin(psi), jnp.sin(gamma)]
-    )
-    return p_trocar + lambda_d * tool_offset * direction
+    return p_trocar + lambda_d * tool_offset * trocar.shaft_direction(gamma, psi)
 
 
 @jax.tree_util.register_dataclass
@@ -435,11 +432,7 @@ def _rcm_control_trocar(
         lam_dot = s_dot / L + gains.K_rcm[2] * (s / L - lam)
         xdot = jnp.clip(jnp.concatenate([qdot, lam_dot[None]]), -gains.clamp, gains.clamp)
         p_rcm = tool.p6 + lam * (tool.p7 - tool.p6)
-        e_t = (
-            target.p_trocar
-            + target.lambda_d * L * -trocar.trocar_frame(target.gamma_d, target.psi_d)[:, 2]
-            - tool.p6
-        )
+        e_t = p6_target(target.p_trocar, target.lambda_d, L, target.gamma_d, target.psi_d) - tool.p6
         info = RCMInfo(
             target.p_trocar - p_rcm, e_t, p_rcm, tool.p6, penetration_angle(tool.p6, p_rcm)
         )
@@ -464,8 +457,14 @@ def singularity_measure(
     column scaled by sqrt(`lambda_weight`) under `weight_lambda`, as the law's inverse sees them.
     trocar: the RCM rows and the angle and depth rows of `rcm_jax.core.trocar.trocar_rows`.
 
-    tool: the pass's `ToolJacobians` (`rcm_jax.core.kinematics.tool_jacobians`); lam: ();
-    target: `RCMTarget` (the trocar law's rows depend on it)."""
+    tool: the pass's `ToolJacobians` (`rcm_jax.core.kinematics.tool_jacobians`), or a scalar
+    kinematics pass (`rcm_jax.core.scalar.Chain`: the world law's measure by the scalar formulas,
+    as the batch-last rollout evaluates it); lam: (); target: `RCMTarget` (the trocar law's rows
+    depend on it)."""
+    if isinstance(tool, sk.Chain):
+        if options.formulation != "trocar":
+            return _world_measure_scalar(gains, tool, lam, options)
+        tool = tool_jacobians(tool)
     if options.formulation == "trocar":
         _, J, _ = trocar.trocar_rows(params, tool, target)
         C, T = J[:2], J[2:]
@@ -479,3 +478,27 @@ def singularity_measure(
     if not options.extended:
         return trocar.sigma_min(mm(C, C.T))
     return trocar.restricted_sigma_min(C, T)
+
+
+def _world_measure_scalar(gains: RCMGains, ch: sk.Chain, lam, options: ControlOptions):
+    """`singularity_measure` of the world law from a scalar pass, entry by entry: the Gram
+    matrices as sums of products (`rcm_jax.core.scalar.gram`), the 3 x 3 solve by the adjugate
+    and the eigenvalue in closed form (`rcm_jax.core.trocar.smallest_eigenvalue3`), so that it
+    is elementwise arithmetic that fuses into the batch-last rollout's few loops; written on
+    arrays it added some hundred small kernels to each logged step and cost the fast path 10-20 %
+    of its throughput at 1024 members (`results/bench/trocar_split_cost_cpu.md`)."""
+    J6, J7 = sk.tool_jacobians(ch)
+    d = sk.sub(ch.p7, ch.p6)
+    C = sk.rows_of([sk.add(a, sk.scale(lam, sk.sub(b, a))) for a, b in zip(J6, J7, strict=True)])
+    C = tuple(row + (d[i],) for i, row in enumerate(C))
+    weights = None
+    if options.weight_lambda:
+        one = jnp.ones_like(lam)
+        weights = (one,) * 7 + (lambda_weight(lam, gains.lambda_margin),)
+    A = sk.gram(C, weights)
+    if not options.extended:
+        return trocar.sigma_min3(A)
+    T = sk.rows_of(J6)  # its lam column is zero, so the weights do not reach it
+    X = [[sum(x * y for x, y in zip(t, c[:7], strict=True)) for c in C] for t in T]  # T C^T
+    S = trocar.schur3(A, sk.gram(T), X)
+    return trocar.sigma_min3(S)

@@ -78,6 +78,20 @@ def split_forces(
     kin: the kinematics pass at the measured q; lam: () the incision's fraction of the shaft;
     r: (7,) N*m the observer's residual; weights: (7,) the diagonal of W (None: identity), e.g.
     the inverse variance of each joint's residual. Returns `Split`."""
+    x, _, b, u, ident = _solve(kin, lam, r, weights)
+    return Split(mm(x[:2], b), mm(x[2:4], b) + x[4] * u, ident)
+
+
+def explained_torque(kin: Pass, lam: ArrayLike, r: ArrayLike) -> jax.Array:
+    """(7,) N*m: the part of the residual r (7,) N*m that the two forces of `split_forces`
+    explain, `A x`; `r` less it is what neither force can make (the observer's scale fit reads
+    it, `rcm_jax.core.observer.scale_moments`)."""
+    x, A, _, _, _ = _solve(kin, lam, r, None)
+    return mm(A, x)
+
+
+def _solve(kin: Pass, lam: ArrayLike, r: ArrayLike, weights: ArrayLike | None):
+    """(x (5,), A (7, 5), b (2, 3), u (3,), identifiability ()): `split_forces`'s solution."""
     A, b, u = split_system(kin, lam)
     Aw = A if weights is None else A * jnp.sqrt(weights)[:, None]
     ident = identifiability(Aw)
@@ -90,9 +104,7 @@ def split_forces(
     eps = 8.0 * jnp.finfo(G.dtype).eps * jnp.trace(G) / 5.0
     rw = r if weights is None else r * jnp.sqrt(weights)
     x = spd_solve(G + jnp.diag(mu2 * D + eps), mm(Aw.T, rw))
-    f_c = mm(x[:2], b)
-    f_t = mm(x[2:4], b) + x[4] * u
-    return Split(f_c, f_t, ident)
+    return x, A, b, u, ident
 
 
 def identifiability(A: jax.Array) -> jax.Array:

@@ -57,6 +57,15 @@ from rcm_jax.core.params import ArmParams
 from rcm_jax.core.small import mm, spd_solve
 
 
+def shaft_direction(gamma: ArrayLike, psi: ArrayLike) -> jax.Array:
+    """(3,) the unit vector from the trocar towards P6 at elevation gamma and azimuth psi (rad)
+    about the references' z axis, `(cos g cos psi, cos g sin psi, sin g)` (eq. 3.13): the one
+    place the task's direction is written (`rcm_jax.core.rcm.p6_target`, `trocar_frame`,
+    `rcm_jax.core.profiles.nominal_tip`)."""
+    cg = jnp.cos(gamma)
+    return jnp.stack([cg * jnp.cos(psi), cg * jnp.sin(psi), jnp.sin(gamma)])
+
+
 def trocar_frame(gamma: ArrayLike, psi: ArrayLike) -> jax.Array:
     """(3, 3) rotation whose columns are the trocar frame's axes in the frame of the references:
     x_T the direction of increasing elevation, y_T of increasing azimuth, z_T = -(cos g cos psi,
@@ -67,7 +76,7 @@ def trocar_frame(gamma: ArrayLike, psi: ArrayLike) -> jax.Array:
     cg, sg, cp, sp = jnp.cos(gamma), jnp.sin(gamma), jnp.cos(psi), jnp.sin(psi)
     x = jnp.stack([-sg * cp, -sg * sp, cg])
     y = jnp.stack([-sp, cp, jnp.zeros_like(sp)])
-    z = -jnp.stack([cg * cp, cg * sp, sg])
+    z = -shaft_direction(gamma, psi)
     return jnp.stack([x, y, z], axis=1)
 
 
@@ -149,3 +158,40 @@ def restricted_sigma_min(C: jax.Array, T: jax.Array) -> jax.Array:
     A = CCt + (1e-30 + 1e-14 * jnp.trace(CCt)) * jnp.eye(C.shape[0], dtype=C.dtype)
     TC = mm(T, C.T)
     return sigma_min(mm(T, T.T) - mm(TC, spd_solve(A, TC.T)))
+
+
+def schur3(A, B, X) -> tuple:
+    """`B - X A^-1 X^T` for 3 x 3 nested sequences (rows of scalars: A, B symmetric, A positive
+    definite), entry by entry by the adjugate of A, with `restricted_sigma_min`'s floor on A:
+    the Schur complement whose smallest eigenvalue `restricted_sigma_min` reads, in elementwise
+    arithmetic for the scalar kernels."""
+    floor = 1e-30 + 1e-14 * (A[0][0] + A[1][1] + A[2][2])
+    a, b, c = A[0][0] + floor, A[0][1], A[0][2]
+    d, e, f = A[1][1] + floor, A[1][2], A[2][2] + floor
+    adj = ((d * f - e * e, c * e - b * f, b * e - c * d),)
+    adj += ((adj[0][1], a * f - c * c, b * c - a * e),)
+    adj += ((adj[0][2], adj[1][2], a * d - b * b),)
+    det = a * adj[0][0] + b * adj[0][1] + c * adj[0][2]
+    Y = [[sum(X[i][k] * adj[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
+    return tuple(
+        tuple(B[i][j] - sum(Y[i][k] * X[j][k] for k in range(3)) / det for j in range(3))
+        for i in range(3)
+    )
+
+
+def sigma_min3(M) -> jax.Array:
+    """`sigma_min` of a 3 x 3 Gram matrix given as rows of scalars (`smallest_eigenvalue3`)."""
+    return jnp.sqrt(jnp.maximum(smallest_eigenvalue3(M), 0.0) + 1e-30)
+
+
+def smallest_eigenvalue3(M) -> jax.Array:
+    """`smallest_eigenvalue` of a symmetric 3 x 3 given as rows of scalars (its upper triangle
+    read), in elementwise arithmetic."""
+    q = (M[0][0] + M[1][1] + M[2][2]) / 3.0
+    p1 = M[0][1] ** 2 + M[0][2] ** 2 + M[1][2] ** 2
+    a, d, f = M[0][0] - q, M[1][1] - q, M[2][2] - q
+    p = jnp.sqrt(((a * a + d * d + f * f) + 2.0 * p1) / 6.0 + 1e-60)
+    b, c, e = M[0][1], M[0][2], M[1][2]
+    det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
+    r = jnp.clip(det / (2.0 * p**3), -1.0 + 1e-12, 1.0 - 1e-12)
+    return q + 2.0 * p * jnp.cos(jnp.arccos(r) / 3.0 + 2.0 * jnp.pi / 3.0)

@@ -655,7 +655,7 @@ def advance(models: Models, sc: Scenario, s: LoopState, impl: str = "array"):
     # the unfiltered estimate: a low-pass's lag inside this loop makes the admittance oscillate
     scale_fit = s.scale_fit
     if sc.fit_scale:
-        moments = jnp.stack(scale_moments(meas.kin, s.lam, obs.r, model.r, meas.n))
+        moments = jnp.stack(scale_moments(meas.kin, s.lam, obs.r, model.r, meas.n, sc.split))
         alpha = -math.expm1(-2.0 * math.pi * SCALE_FIT_HZ * dt)
         scale_fit = scale_fit + alpha * (moments - scale_fit)
     r_scale = scale_beta(sc, scale_fit) * model.r  # zeros without the fit
@@ -712,7 +712,11 @@ def row(
         return rotate(R_wb, v, kin_m)
 
     target = task_target(nominal, sc, s, kin_m)
-    tool_m = tool_jacobians(kin_m)
+    # the scalar pass itself: the measure's scalar formulas stack no Jacobian into arrays
+    tool_m = kin_m if impl == "scalar" else tool_jacobians(kin_m)
+    tau_ext = point_torque(kin_true, 7, p_app_b, f_b)
+    if sc.tip_contact:
+        tau_ext = tau_ext + mm(tool_jacobians(kin_true).J7.T, rotate(R_wb.T, ri.f_tip, kin_true))
     return log_row(
         sc,
         nominal,
@@ -724,8 +728,7 @@ def row(
         f_hat=world(f_hat_b),  # eq. 5.7
         f_hat_sensor=rotate(R7_m.T, f_hat_b, kin_m),  # eq. 4.9 (the force at the flange sensor)
         wrench_hat=jnp.concatenate([world(wrench_b[:3]), world(wrench_b[3:])]),
-        tau_ext=point_torque(kin_true, 7, p_app_b, f_b)
-        + mm(tool_jacobians(kin_true).J7.T, rotate(R_wb.T, ri.f_tip, kin_true)),
+        tau_ext=tau_ext,
         residual=ri.r,
         tau_cmd=ri.tau,
         k_hat=stiffness_estimate(sc, s) if sc.reaction == "scheduled" else jnp.zeros_like(s.t),
