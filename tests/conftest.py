@@ -44,20 +44,32 @@ if _CACHE not in os.environ:
     os.environ[_CACHE_OWNER] = str(os.getpid())
 jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE])
 
-# The longest files first: `make test` hands whole files to its workers (--dist loadfile) in
-# this order, so that no long file starts last while the other worker idles (measured, 2-core
-# CPU: test_tune 260 s, test_bench 165 s, ... of ~1340 s). Other files follow in their order.
+# The longest files first, longest first (so that the last files to start are short ones and
+# neither worker idles at the end): `make test` hands whole files to its workers
+# (--dist loadfile) in this order. Measured item time on the 2-core CPU (seconds, stop 48's
+# suite): test_tune ~310, test_bench ~280, test_layouts ~205, test_force_study ~200,
+# test_dynamics ~165, test_multi_process ~145, ... Other files follow in their order.
 _LONG_FILES = (
     "test_tune.py",
     "test_bench.py",
-    "test_closed_loop.py",
-    "test_rcm_force.py",
-    "test_sweep.py",
     "test_layouts.py",
-    "test_scalar_kernels.py",
-    "test_store.py",
     "test_force_study.py",
+    "test_dynamics.py",
+    "test_multi_process.py",
     "test_sim_params.py",
+    "test_closed_loop.py",
+    "test_split.py",
+    "test_stability.py",
+    "test_trocar.py",
+    "test_warm_start.py",
+    "test_rcm_force.py",
+    "test_kinematic_sim.py",
+    "test_scalar_kernels.py",
+    "test_scheduled.py",
+    "test_runaway.py",
+    "test_render.py",
+    "test_sweep.py",
+    "test_store.py",
 )
 
 
